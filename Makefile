@@ -1,0 +1,28 @@
+# Fresh-machine entry points: `make serve` and `make test` create .venv, install what they need, and run.
+VENV ?= .venv
+PYTHON ?= python3
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha256sum | cut -c1-12)
+
+.PHONY: serve test test-slow lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q -e '.[serve,dev]'
+	rm -f $(VENV)/.installed-* && touch $(STAMP)
+
+serve: $(STAMP)
+	$(BIN)/drivepi demo
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy clients/wire.py model/generation.py model/prompts.py
+
+test: lint
+	$(BIN)/pytest -q
+
+test-slow: $(STAMP)
+	$(BIN)/pytest -q -m slow
+
+clean:
+	rm -rf $(VENV) build dist *.egg-info

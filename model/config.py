@@ -1,0 +1,132 @@
+"""DrivePI's model configuration: the vision side, the heads and the Qwen2 backbone as a sub-config.
+
+Saved as ``config.json`` next to the weights, so a checkpoint carries everything needed to rebuild it.
+
+Example::
+
+    config = DrivePIConfig.from_preset("tiny")
+    config.num_vision_tokens   # 400 = (100 / 5) ** 2
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from transformers import AutoConfig, PreTrainedConfig, Qwen2Config
+from transformers.configuration_utils import SubConfigSpec
+
+from drivepi.clients.wire import GRID_SHAPE
+
+# Qwen2.5 shapes (DESIGN §2). transformers' Qwen2Config defaults are Qwen2-7B's, with rope θ 1e4 and
+# untied embeddings, so every preset states tie and θ explicitly.
+_LLM_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(
+        hidden_size=192, num_hidden_layers=4, num_attention_heads=6, num_key_value_heads=2,
+        intermediate_size=512, vocab_size=768, max_position_embeddings=2048,
+    ),
+    "qwen2.5-0.5b": dict(
+        hidden_size=896, num_hidden_layers=24, num_attention_heads=14, num_key_value_heads=2,
+        intermediate_size=4864, vocab_size=151936, max_position_embeddings=32768,
+    ),
+    "qwen2.5-3b": dict(
+        hidden_size=2048, num_hidden_layers=36, num_attention_heads=16, num_key_value_heads=2,
+        intermediate_size=11008, vocab_size=151936, max_position_embeddings=32768,
+    ),
+}
+
+# The vision side grows with the backbone, but stays a BEV encoder we train ourselves.
+_VISION_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(bev_channels=64, camera_channels=48, image_size=[96, 176]),
+    "qwen2.5-0.5b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704]),
+    "qwen2.5-3b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704]),
+}
+
+PRESETS = tuple(_LLM_PRESETS)
+
+
+def qwen2_config(**overrides: Any) -> Qwen2Config:
+    """A Qwen2Config with Qwen2.5's conventions (tied embeddings, rope θ 1e6) unless overridden."""
+    kwargs: dict[str, Any] = dict(
+        tie_word_embeddings=True,
+        rope_parameters={"rope_type": "default", "rope_theta": 1_000_000.0},
+        rms_norm_eps=1e-6,
+        hidden_act="silu",
+    )
+    kwargs.update(overrides)
+    return Qwen2Config(**kwargs)
+
+
+class DrivePIConfig(PreTrainedConfig):
+    """Configuration of a DrivePI model; ``text_config`` is the Qwen2 backbone's."""
+
+    model_type = "drivepi"
+    sub_configs_defaults = {"text_config": SubConfigSpec(config_class=Qwen2Config)}
+
+    text_config: dict | PreTrainedConfig | None = None
+    preset: str = "custom"
+    # BEV feature map: bev_size × bev_size cells over the occupancy grid's x, y range.
+    bev_size: int = 100
+    bev_channels: int = 64
+    # Spatial projector: K×K patches of the BEV map become one vision token each.
+    patch_size: int = 5
+    projector_heads: int = 4
+    # LiDAR pillars: per-point features pooled per BEV cell, plus a (height × time-lag) histogram.
+    pillar_channels: int = 32
+    lidar_height_bins: int = 8
+    lidar_time_bins: int = 2
+    max_time_lag: float = 0.5
+    # Cameras: CNN at stride 16, lift-splat over depth bins.
+    image_size: list[int] | None = None  # [height, width]
+    camera_channels: int = 48
+    depth_min: float = 1.0
+    depth_max: float = 49.0
+    depth_bins: int = 24
+    use_lidar: bool = True
+    use_cameras: bool = True
+    # Heads.
+    occupancy_grid: list[int] | None = None
+    num_classes: int = 17
+    use_hidden_weighting: bool = False
+    action_hidden: int = 256
+    diffusion_train_steps: int = 1000
+    diffusion_truncate_step: int = 50
+    diffusion_inference_steps: int = 2
+    # Special tokens, set when the tokenizer is attached.
+    vision_token_id: int | None = None
+    trained: bool = False
+    tie_word_embeddings: bool = True
+
+    def __post_init__(self, **kwargs: Any) -> None:
+        super().__post_init__(**kwargs)
+        if self.image_size is None:
+            self.image_size = [96, 176]
+        if self.occupancy_grid is None:
+            self.occupancy_grid = list(GRID_SHAPE)
+        self.tie_word_embeddings = bool(self.text_config.tie_word_embeddings)
+        if self.bev_size % self.patch_size:
+            raise ValueError(f"bev_size {self.bev_size} must be a multiple of patch_size {self.patch_size}")
+        if self.occupancy_grid[0] % self.bev_size:
+            raise ValueError(f"occupancy grid {self.occupancy_grid} must be a multiple of bev_size {self.bev_size}")
+
+    @property
+    def num_vision_tokens(self) -> int:
+        return (self.bev_size // self.patch_size) ** 2
+
+    @property
+    def upsample_factor(self) -> int:
+        """Occupancy cells per BEV cell along x and y."""
+        return self.occupancy_grid[0] // self.bev_size
+
+    @classmethod
+    def from_preset(cls, name: str, **overrides: Any) -> DrivePIConfig:
+        if name not in _LLM_PRESETS:
+            raise ValueError(f"unknown preset {name!r}; choose one of {list(PRESETS)}")
+        llm = dict(_LLM_PRESETS[name])
+        llm.update(overrides.pop("text_config", {}))
+        vision = dict(_VISION_PRESETS[name])
+        vision.update(overrides)
+        return cls(text_config=qwen2_config(**llm), preset=name, **vision)
+
+
+# So that Auto* classes (AutoTokenizer reads config.json too) recognise a DrivePI checkpoint directory.
+AutoConfig.register(DrivePIConfig.model_type, DrivePIConfig, exist_ok=True)

@@ -1,0 +1,305 @@
+"""DrivePI: BEV encoder → spatial projector → Qwen2 decoder → text, occupancy, flow and trajectory heads.
+
+Vision tokens come before the question, so their hidden states (and so occupancy, flow and the
+trajectory) depend on the scene alone: one prefix forward per scene gives everything the dense heads
+need, and its KV cache is reused, as a copy, by every question on that scene.
+
+Example::
+
+    model = load_default()
+    prediction = model.predict([scene], ["What is the safe action of the ego car?"])[0]
+    prediction.answer, prediction.occupancy.shape, prediction.trajectory
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase, Qwen2Model
+from transformers import initialization as init
+
+from drivepi.clients.wire import FREE_LABEL, Scene
+
+from . import prompts
+from .config import DrivePIConfig
+from .encoder import BEVEncoder
+from .generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
+from .heads import ActionDiffusionHead, FlowHead, OccupancyHead
+from .preprocess import SceneBatch, preprocess
+from .projector import BEVDecoder, SpatialProjector
+from .tokenizer import load_tokenizer, stop_token_ids
+
+
+@dataclass
+class PrefixState:
+    """What one prefix forward leaves behind for a batch of B scenes.
+
+    ``keys``/``values`` hold the KV cache of the system + vision tokens per layer, [B, kv_heads, T, head_dim];
+    ``vision_hidden`` [B, N, C_l] is what the dense heads read. Ego status rides along for the planner.
+    """
+
+    keys: list[torch.Tensor]
+    values: list[torch.Tensor]
+    vision_hidden: torch.Tensor
+    ego: torch.Tensor
+    ego_mask: torch.Tensor
+    command: torch.Tensor
+
+    @property
+    def length(self) -> int:
+        return self.keys[0].shape[2]
+
+    @property
+    def batch_size(self) -> int:
+        return self.vision_hidden.shape[0]
+
+    @property
+    def nbytes(self) -> int:
+        tensors = [*self.keys, *self.values, self.vision_hidden, self.ego, self.ego_mask, self.command]
+        return sum(t.numel() * t.element_size() for t in tensors)
+
+    def select(self, index: int) -> PrefixState:
+        """Scene ``index`` alone, in its own storage (so the batch's tensors can be freed)."""
+        def take(t: torch.Tensor) -> torch.Tensor:
+            return t[index : index + 1].clone()
+
+        return PrefixState([take(k) for k in self.keys], [take(v) for v in self.values], take(self.vision_hidden),
+                           take(self.ego), take(self.ego_mask), take(self.command))
+
+    @staticmethod
+    def concat(states: Sequence[PrefixState]) -> PrefixState:
+        """Stack single-scene states into one batch (for batched heads or decode)."""
+        layers = range(len(states[0].keys))
+        return PrefixState(
+            [torch.cat([s.keys[i] for s in states]) for i in layers],
+            [torch.cat([s.values[i] for s in states]) for i in layers],
+            *(torch.cat([getattr(s, name) for s in states]) for name in ("vision_hidden", "ego", "ego_mask", "command")),
+        )
+
+    def cache(self) -> DynamicCache:
+        """A fresh KV cache holding a *copy* of the prefix: forward mutates the cache it is given."""
+        return DynamicCache(ddp_cache_data=[(k.clone(), v.clone()) for k, v in zip(self.keys, self.values)])
+
+
+@dataclass
+class HeadOutputs:
+    occupancy: torch.Tensor  # [B, X, Y, Z] uint8 labels
+    flow: torch.Tensor  # [B, X, Y, Z, 2] float32 m/s
+    trajectory: torch.Tensor  # [B, S, 6, 2] float32 cumulative ego-frame metres
+
+
+@dataclass
+class Prediction:
+    """Everything DrivePI says about one scene (numpy, CPU)."""
+
+    occupancy: np.ndarray  # uint8 [200, 200, 16], free = 16
+    flow: np.ndarray  # float32 [200, 200, 16, 2]
+    trajectory: np.ndarray  # float32 [6, 2], cumulative (x, y) in the ego frame
+    answer: str | None = None
+
+
+class DrivePI(PreTrainedModel):
+    """The whole model. ``tokenizer`` is attached by :meth:`from_pretrained` / :func:`build_model`."""
+
+    config_class = DrivePIConfig
+    config: DrivePIConfig
+    base_model_prefix = "drivepi"
+    main_input_name = "input_ids"
+    _tied_weights_keys = {"lm_head.weight": "llm.embed_tokens.weight"}
+    _supports_sdpa = True
+    _no_split_modules = ["Qwen2DecoderLayer"]
+
+    def __init__(self, config: DrivePIConfig) -> None:
+        super().__init__(config)
+        text = config.text_config
+        self.encoder = BEVEncoder(config)
+        self.projector = SpatialProjector(config)
+        self.llm = Qwen2Model(text)
+        self.lm_head = nn.Linear(text.hidden_size, text.vocab_size, bias=False)
+        # The paper's ablation: heads read h = Σ softmax(w)_i F_i over all hidden states, or the last one.
+        self.layer_weights = nn.Parameter(torch.zeros(text.num_hidden_layers + 1)) if config.use_hidden_weighting else None
+        self.bev_decoder = BEVDecoder(config)
+        self.heads = nn.ModuleDict({
+            "occupancy": OccupancyHead(config),
+            "flow": FlowHead(config),
+            "action": ActionDiffusionHead(config),
+        })
+        self.tokenizer: PreTrainedTokenizerBase | None = None
+        self.post_init()
+
+    def _init_weights(self, module: nn.Module) -> None:
+        super()._init_weights(module)
+        if isinstance(module, nn.Conv2d):
+            init.kaiming_normal_(module.weight, nonlinearity="relu")
+        elif isinstance(module, SpatialProjector):
+            init.normal_(module.within_patch, std=0.02)
+        elif isinstance(module, DrivePI) and module.layer_weights is not None:
+            init.zeros_(module.layer_weights)
+
+    # ------------------------------------------------------------------------------------------ tokens
+
+    def attach_tokenizer(self, tokenizer: PreTrainedTokenizerBase) -> None:
+        vision_id = tokenizer.convert_tokens_to_ids(prompts.VISION_TOKEN)
+        if vision_id is None or vision_id == tokenizer.unk_token_id:
+            raise ValueError(f"the tokenizer has no {prompts.VISION_TOKEN} token; see tokenizer.add_drivepi_tokens")
+        if len(tokenizer) > self.config.text_config.vocab_size:
+            raise ValueError(f"tokenizer has {len(tokenizer)} tokens, more than the model's vocab {self.config.text_config.vocab_size}")
+        self.config.vision_token_id = vision_id
+        self.tokenizer = tokenizer
+        ids = tokenizer(prompts.chat_prefix(self.config.num_vision_tokens), add_special_tokens=False).input_ids
+        self.prefix_ids = torch.tensor(ids, dtype=torch.long)
+        positions = (self.prefix_ids == vision_id).nonzero().flatten()
+        self.vision_start = int(positions[0])
+        self.stop_ids = frozenset(stop_token_ids(tokenizer))
+
+    def question_ids(self, question: str) -> list[int]:
+        return self.tokenizer(prompts.chat_question(question), add_special_tokens=False).input_ids
+
+    # ------------------------------------------------------------------------------------------ forward
+
+    def vision_tokens(self, batch: SceneBatch) -> torch.Tensor:
+        """Scenes → vision tokens [B, N, C_l]."""
+        return self.projector(self.encoder(batch))
+
+    def prefix_embeddings(self, vision: torch.Tensor) -> torch.Tensor:
+        """[system tokens][vision tokens] embeddings [B, T, C_l]."""
+        ids = self.prefix_ids.to(vision.device)
+        embeds = self.llm.embed_tokens(ids)[None].expand(vision.shape[0], -1, -1)  # (B, T, C_l)
+        n = vision.shape[1]
+        return torch.cat([embeds[:, : self.vision_start], vision, embeds[:, self.vision_start + n :]], dim=1)
+
+    def head_features(self, last_hidden: torch.Tensor, all_hidden: tuple[torch.Tensor, ...] | None) -> torch.Tensor:
+        """Hidden states at the vision positions (last layer, or the learned mix) → [B, N, C_l]."""
+        span = slice(self.vision_start, self.vision_start + self.config.num_vision_tokens)
+        if self.layer_weights is None:
+            return last_hidden[:, span]
+        weights = self.layer_weights.softmax(dim=0)
+        return sum(w * h[:, span] for w, h in zip(weights, all_hidden))
+
+    @torch.no_grad()
+    def encode(self, batch: SceneBatch) -> PrefixState:
+        """One prefix forward for a batch of scenes (all prefixes have the same length)."""
+        batch = batch.to(self.device)
+        embeds = self.prefix_embeddings(self.vision_tokens(batch))
+        cache = DynamicCache(config=self.config.text_config)
+        out = self.llm(inputs_embeds=embeds, cache=cache, use_cache=True,
+                       output_hidden_states=self.layer_weights is not None)
+        return PrefixState(
+            keys=[layer.keys for layer in cache.layers],
+            values=[layer.values for layer in cache.layers],
+            vision_hidden=self.head_features(out.last_hidden_state, out.hidden_states),
+            ego=batch.ego, ego_mask=batch.ego_mask, command=batch.command,
+        )
+
+    def decode_tokens(self, input_ids: torch.Tensor, cache: DynamicCache, attention_mask: torch.Tensor | None = None,
+                      position_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """Extend ``cache`` by ``input_ids`` [B, L]; next-token logits [B, V] of the last position."""
+        out = self.llm(input_ids=input_ids, cache=cache, use_cache=True, attention_mask=attention_mask,
+                       position_ids=position_ids)
+        logits = self.lm_head(out.last_hidden_state[:, -1])
+        # Embedding rows past the tokenizer (padding to a round vocab size) are never valid tokens.
+        logits[:, len(self.tokenizer):] = float("-inf")
+        return logits
+
+    @torch.no_grad()
+    def run_heads(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> HeadOutputs:
+        """Occupancy, flow and trajectory samples from cached vision hidden states."""
+        features = self.bev_decoder(prefix.vision_hidden)  # (B, C, X, Y)
+        labels = self.heads["occupancy"].decode(self.heads["occupancy"](features))
+        flow = self.heads["flow"].decode(self.heads["flow"](features), labels, FREE_LABEL)
+        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        action = self.heads["action"]
+        steps = action(features, prefix.ego.to(features.dtype), prefix.ego_mask, prefix.command, num_samples, generator)
+        return HeadOutputs(occupancy=labels, flow=flow, trajectory=action.decode(steps))
+
+    @torch.no_grad()
+    def generate(self, prefix: PrefixState, question: str, params: SamplingParams = SamplingParams(),
+                 on_token: Callable[[int, str], None] | None = None) -> GenerationResult:
+        """The reference one-sequence generator: continues from a copy of one scene's prefix KV."""
+        if prefix.batch_size != 1:
+            raise ValueError("generate() takes the prefix of a single scene; see PrefixState.select")
+        question_ids = self.question_ids(question)
+        limit = self.config.text_config.max_position_embeddings
+        if prefix.length + len(question_ids) + params.max_new_tokens > limit:
+            raise ValueError(f"question: too long ({len(question_ids)} tokens) for the {limit}-token context")
+        cache = prefix.cache()
+        logits = self.decode_tokens(torch.tensor([question_ids], device=self.device), cache)
+        text = SequenceText(self.tokenizer, params, self.stop_ids)
+        sampler = TokenSampler(params)
+        while True:
+            token = sampler.sample(logits[0])
+            piece = text.add(token)
+            if on_token is not None and text.finish_reason != "eos_token":
+                on_token(token, piece)
+            if text.finish_reason is not None:
+                break
+            logits = self.decode_tokens(torch.tensor([[token]], device=self.device), cache)
+        return GenerationResult(text.text, text.token_ids, text.finish_reason, prefix.length + len(question_ids))
+
+    def forward(self, batch: SceneBatch, text_ids: torch.Tensor | None = None) -> dict[str, Any]:
+        """The full training forward: prefix + optional text [B, L] in one pass; raw head outputs.
+
+        Returns ``lm_logits`` [B, L, V] for the text positions (None without text), ``occupancy``
+        logits, ``flow``, ``features`` (F_out, for the action head's loss).
+        """
+        embeds = self.prefix_embeddings(self.vision_tokens(batch))
+        if text_ids is not None:
+            embeds = torch.cat([embeds, self.llm.embed_tokens(text_ids)], dim=1)
+        out = self.llm(inputs_embeds=embeds, use_cache=False, output_hidden_states=self.layer_weights is not None)
+        features = self.bev_decoder(self.head_features(out.last_hidden_state, out.hidden_states))
+        lm_logits = None
+        if text_ids is not None:
+            # The last prefix position predicts the first text token, so keep it.
+            lm_logits = self.lm_head(out.last_hidden_state[:, self.prefix_ids.numel() - 1 :])
+        return {
+            "lm_logits": lm_logits,
+            "occupancy": self.heads["occupancy"](features),
+            "flow": self.heads["flow"](features),
+            "features": features,
+        }
+
+    # ------------------------------------------------------------------------------------------ high level
+
+    @torch.no_grad()
+    def predict(self, scenes: Sequence[Scene], questions: Sequence[str | None] | None = None,
+                max_new_tokens: int = 64) -> list[Prediction]:
+        """All heads for each scene, plus a greedy answer where a question is given."""
+        prefix = self.encode(preprocess(list(scenes), self.config))
+        heads = self.run_heads(prefix, seed=0)
+        questions = list(questions) if questions is not None else [None] * len(scenes)
+        if len(questions) != len(scenes):
+            raise ValueError("questions: give one (or None) per scene")
+        predictions = []
+        for i, question in enumerate(questions):
+            answer = None
+            if question is not None:
+                answer = self.generate(prefix.select(i), question, SamplingParams(max_new_tokens=max_new_tokens)).text
+            predictions.append(Prediction(
+                occupancy=heads.occupancy[i].cpu().numpy(),
+                flow=heads.flow[i].cpu().numpy().astype(np.float32),
+                trajectory=heads.trajectory[i, 0].cpu().numpy().astype(np.float32),
+                answer=answer,
+            ))
+        return predictions
+
+    # ------------------------------------------------------------------------------------------ checkpoints
+
+    def save_pretrained(self, save_directory: str | Path, **kwargs: Any) -> None:  # type: ignore[override]
+        super().save_pretrained(save_directory, safe_serialization=True, **kwargs)
+        if self.tokenizer is not None:
+            self.tokenizer.save_pretrained(str(save_directory))
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, *args: Any, **kwargs: Any) -> DrivePI:  # type: ignore[override]
+        """Load a DrivePI checkpoint directory (config.json, model.safetensors, tokenizer); local files only."""
+        kwargs.setdefault("local_files_only", True)
+        kwargs.setdefault("use_safetensors", True)
+        model = super().from_pretrained(str(path), *args, **kwargs)
+        model.attach_tokenizer(load_tokenizer(path))
+        return model.eval()

@@ -1,0 +1,124 @@
+"""Per-sequence sampling and stop handling, shared by the reference generator and the batching engine.
+
+A request's sampling parameters are its own configuration (STYLE §3): checked once, never edited.
+Each sequence owns a seeded ``torch.Generator``, so a seeded answer does not depend on what else was
+in the batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from tokenizers.decoders import DecodeStream
+from transformers import PreTrainedTokenizerBase
+from transformers.generation.logits_process import LogitsProcessor, TemperatureLogitsWarper, TopPLogitsWarper
+
+# Finish reasons, named as TGI names them (the stream format is TGI's).
+FINISH_EOS, FINISH_STOP, FINISH_LENGTH = "eos_token", "stop_sequence", "length"
+
+
+@dataclass(frozen=True)
+class SamplingParams:
+    """How to pick tokens for one answer; ``temperature == 0`` is greedy.
+
+    Example::
+
+        SamplingParams(max_new_tokens=32, temperature=0.7, top_p=0.9, seed=1, stop=("\\n",))
+    """
+
+    max_new_tokens: int = 64
+    temperature: float = 0.0
+    top_p: float = 1.0
+    seed: int | None = None
+    stop: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.max_new_tokens <= 4096:
+            raise ValueError("max_new_tokens: must be between 1 and 4096")
+        if not 0.0 <= self.temperature <= 10.0:
+            raise ValueError("temperature: must be between 0 and 10")
+        if not 0.0 < self.top_p <= 1.0:
+            raise ValueError("top_p: must be in (0, 1]")
+        if self.seed is not None and not 0 <= self.seed < 2**63:
+            raise ValueError("seed: must be a non-negative 64-bit integer")
+        if len(self.stop) > 8 or any(not s or len(s) > 64 for s in self.stop):
+            raise ValueError("stop: at most 8 non-empty strings of at most 64 characters")
+
+    @property
+    def is_greedy(self) -> bool:
+        return self.temperature == 0.0
+
+
+class TokenSampler:
+    """Picks the next token of one sequence from its logits [V], using transformers' warpers."""
+
+    def __init__(self, params: SamplingParams) -> None:
+        self.params = params
+        self.warpers: list[LogitsProcessor] = []
+        if not params.is_greedy:
+            self.warpers.append(TemperatureLogitsWarper(params.temperature))
+            if params.top_p < 1.0:
+                self.warpers.append(TopPLogitsWarper(params.top_p))
+        self.generator = torch.Generator()
+        if params.seed is not None:
+            self.generator.manual_seed(params.seed)
+        else:
+            self.generator.seed()
+
+    def sample(self, logits: torch.Tensor) -> int:
+        if self.params.is_greedy:
+            return int(logits.argmax())
+        scores = logits.float().cpu()[None]  # (1, V)
+        for warper in self.warpers:
+            scores = warper(None, scores)
+        probs = scores.softmax(dim=-1)
+        return int(torch.multinomial(probs[0], 1, generator=self.generator))
+
+
+@dataclass
+class SequenceText:
+    """Incremental detokenisation and stop conditions for one sequence.
+
+    ``add(token)`` returns the text the token completes ("" while a multi-byte character is still
+    partial) and sets ``finish_reason`` when the sequence must end.
+    """
+
+    tokenizer: PreTrainedTokenizerBase
+    params: SamplingParams
+    stop_token_ids: frozenset[int]
+    token_ids: list[int] = field(default_factory=list)
+    text: str = ""
+    finish_reason: str | None = None
+
+    def __post_init__(self) -> None:
+        self._stream = DecodeStream(skip_special_tokens=True)
+
+    def add(self, token: int) -> str:
+        if token in self.stop_token_ids:
+            self.finish_reason = FINISH_EOS
+            return ""
+        self.token_ids.append(token)
+        piece = self._stream.step(self.tokenizer.backend_tokenizer, token) or ""
+        self.text += piece
+        for stop in self.params.stop:
+            cut = self.text.find(stop)
+            if cut >= 0:
+                self.text = self.text[:cut]  # the stop string itself is not part of the answer
+                self.finish_reason = FINISH_STOP
+                break
+        if self.finish_reason is None and len(self.token_ids) >= self.params.max_new_tokens:
+            self.finish_reason = FINISH_LENGTH
+        return piece
+
+
+@dataclass
+class GenerationResult:
+    text: str
+    token_ids: list[int]
+    finish_reason: str
+    prompt_tokens: int
+
+    @property
+    def generated_tokens(self) -> int:
+        return len(self.token_ids)
