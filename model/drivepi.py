@@ -208,15 +208,25 @@ class DrivePI(PreTrainedModel):
         return logits
 
     @torch.no_grad()
-    def run_heads(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> HeadOutputs:
-        """Occupancy, flow and trajectory samples from cached vision hidden states."""
+    def dense_heads(self, prefix: PrefixState) -> tuple[torch.Tensor, torch.Tensor]:
+        """Occupancy labels [B, X, Y, Z] and flow [B, X, Y, Z, 2] from cached vision hidden states."""
         features = self.bev_decoder(prefix.vision_hidden)  # (B, C, X, Y)
         labels = self.heads["occupancy"].decode(self.heads["occupancy"](features))
-        flow = self.heads["flow"].decode(self.heads["flow"](features), labels, FREE_LABEL)
+        return labels, self.heads["flow"].decode(self.heads["flow"](features), labels, FREE_LABEL)
+
+    @torch.no_grad()
+    def plan(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> torch.Tensor:
+        """Trajectory samples [B, S, 6, 2] (cumulative ego-frame metres); ``seed`` makes them reproducible."""
+        features = self.bev_decoder(prefix.vision_hidden)
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         action = self.heads["action"]
         steps = action(features, prefix.ego.to(features.dtype), prefix.ego_mask, prefix.command, num_samples, generator)
-        return HeadOutputs(occupancy=labels, flow=flow, trajectory=action.decode(steps))
+        return action.decode(steps)
+
+    def run_heads(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> HeadOutputs:
+        """All three dense heads of a batch, from the same cached vision hidden states."""
+        labels, flow = self.dense_heads(prefix)
+        return HeadOutputs(occupancy=labels, flow=flow, trajectory=self.plan(prefix, num_samples, seed))
 
     @torch.no_grad()
     def generate(self, prefix: PrefixState, question: str, params: SamplingParams = SamplingParams(),

@@ -99,7 +99,7 @@ class RayHits:
 def cast_rays(grids: Sequence[np.ndarray], origins: np.ndarray, directions: np.ndarray) -> list[RayHits]:
     """March every (origin, direction) ray through each label grid [X, Y, Z] (free = 16) at once.
 
-    ``origins`` [S, 3] and ``directions`` [D, 3] (unit) are in ego metres; rays are ordered
+    ``origins`` [S, 3] and ``directions`` [D, 3] (normalised here) are in ego metres; rays are ordered
     origin-major (R = S·D). The grids share one traversal, since the voxels a ray crosses do not
     depend on the labels; a ray stops once it has hit in every grid or left the grid. Exact DDA in
     voxel units (the voxels are cubes, so a voxel-unit distance times VOXEL_SIZE is metres).
@@ -110,6 +110,7 @@ def cast_rays(grids: Sequence[np.ndarray], origins: np.ndarray, directions: np.n
     flat = [np.ascontiguousarray(grid, dtype=np.uint8).reshape(-1) for grid in grids]  # each [X·Y·Z]
     origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)  # [S, 3]
     directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)  # [D, 3]
+    directions = directions / np.linalg.norm(directions, axis=1, keepdims=True)  # depths need unit rays
     start = (origins - np.array(RANGE_MIN)) / VOXEL_SIZE  # [S, 3] voxel units
     if ((start < 0) | (start >= np.array(shape))).any():
         raise ValueError(

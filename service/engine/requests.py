@@ -1,0 +1,132 @@
+"""Work items the engine queues and runs, and the token stream that carries an answer back to asyncio."""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivepi.clients.wire import Scene
+from drivepi.model.drivepi import PrefixState
+from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
+
+from .errors import Cancelled, EngineError
+
+
+@dataclass(eq=False)
+class WorkItem:
+    """Something waiting for the worker: a future for its result, a deadline, a cancel flag."""
+
+    future: concurrent.futures.Future = field(default_factory=concurrent.futures.Future)
+    submitted: float = field(default_factory=time.monotonic)
+    deadline: float | None = None
+    cancelled: bool = False  # set from another thread; a plain bool store is atomic in CPython
+
+    def is_expired(self, now: float) -> bool:
+        return self.deadline is not None and now > self.deadline
+
+    def fail(self, error: BaseException) -> None:
+        if not self.future.done():
+            self.future.set_exception(error)
+
+    def resolve(self, value: Any) -> None:
+        if not self.future.done():
+            self.future.set_result(value)
+
+
+@dataclass(eq=False)
+class PrefillItem(WorkItem):
+    scene_id: str = ""
+    scene: Scene | None = None
+
+
+@dataclass(eq=False)
+class HeadsItem(WorkItem):
+    """Dense heads (``num_samples == 0``) or a trajectory of ``num_samples`` samples for one scene."""
+
+    scene_id: str = ""
+    prefix: PrefixState | None = None
+    num_samples: int = 0
+    seed: int | None = None
+
+
+@dataclass
+class TokenEvent:
+    index: int
+    token_id: int
+    text: str
+
+
+class TokenStream:
+    """An async iterator of :class:`TokenEvent`; after it ends, ``result`` holds the whole answer.
+
+    The worker thread pushes into it through the owning event loop, so it is safe across threads.
+    ``cancel()`` frees the sequence's decode slot at the next step.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._queue: asyncio.Queue[TokenEvent | GenerationResult | BaseException] = asyncio.Queue()
+        self.result: GenerationResult | None = None
+        self.sequence: Sequence | None = None
+
+    def push(self, event: TokenEvent | GenerationResult | BaseException) -> None:
+        try:
+            self._loop.call_soon_threadsafe(self._queue.put_nowait, event)
+        except RuntimeError:  # the loop is closed: nobody is listening any more
+            pass
+
+    def cancel(self) -> None:
+        if self.sequence is not None:
+            self.sequence.cancelled = True
+
+    def __aiter__(self) -> AsyncIterator[TokenEvent]:
+        return self._events()
+
+    async def _events(self) -> AsyncIterator[TokenEvent]:
+        try:
+            while True:
+                event = await self._queue.get()
+                if isinstance(event, BaseException):
+                    raise event
+                if isinstance(event, GenerationResult):
+                    self.result = event
+                    return
+                yield event
+        finally:
+            if self.result is None:
+                self.cancel()  # the consumer stopped early: free the slot
+
+    async def collect(self) -> GenerationResult:
+        async for _ in self:
+            pass
+        assert self.result is not None
+        return self.result
+
+
+@dataclass(eq=False)
+class Sequence(WorkItem):
+    """One answer being generated: waiting to join, then running in the decode batch."""
+
+    scene_id: str = ""
+    prefix: PrefixState | None = None
+    question_ids: list[int] = field(default_factory=list)
+    params: SamplingParams = field(default_factory=SamplingParams)
+    stream: TokenStream | None = None
+    sampler: TokenSampler | None = None
+    text: SequenceText | None = None
+    last_token: int = -1
+    last_token_time: float = 0.0
+
+    def emit(self, event: TokenEvent | GenerationResult | BaseException) -> None:
+        if self.stream is not None:
+            self.stream.push(event)
+
+    def fail(self, error: BaseException) -> None:
+        self.emit(error if isinstance(error, EngineError) else EngineError(str(error)))
+
+    def cancel_error(self) -> Cancelled:
+        return Cancelled("the client went away")

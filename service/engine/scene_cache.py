@@ -1,0 +1,109 @@
+"""The scene cache: per scene id, the decoded scene, its prefix state and its dense head results.
+
+LRU bounded in bytes. The scene itself is kept so an evicted prefix can be recomputed without the
+client; when the whole entry is evicted the scene is gone and the client re-uploads it (ids are
+content hashes, so any replica can rebuild it). Thread-safe: HTTP handlers read it, the worker writes.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivepi.clients.wire import Scene
+from drivepi.model.drivepi import PrefixState
+
+
+def scene_nbytes(scene: Scene) -> int:
+    points = 0 if scene.lidar_points is None else scene.lidar_points.nbytes
+    return points + sum(len(camera.image) for camera in scene.cameras)
+
+
+@dataclass
+class SceneEntry:
+    scene: Scene
+    prefix: PrefixState | None = None
+    occupancy: np.ndarray | None = None  # uint8 [X, Y, Z]
+    flow: np.ndarray | None = None  # float16 [X, Y, Z, 2]: what the wire sends, half the memory
+    scene_bytes: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.scene_bytes = scene_nbytes(self.scene)
+
+    @property
+    def nbytes(self) -> int:
+        total = self.scene_bytes
+        if self.prefix is not None:
+            total += self.prefix.nbytes
+        for array in (self.occupancy, self.flow):
+            if array is not None:
+                total += array.nbytes
+        return total
+
+
+class SceneCache:
+    """Example::
+
+        cache = SceneCache(max_bytes=512 << 20)
+        cache.put("ab12…", SceneEntry(scene))
+        entry = cache.get("ab12…")     # counts a hit and makes it most recent
+    """
+
+    def __init__(self, max_bytes: int, on_event: Callable[[str], None] = lambda event: None) -> None:
+        self.max_bytes = max_bytes
+        self._entries: OrderedDict[str, SceneEntry] = OrderedDict()
+        self._lock = threading.Lock()
+        self._on_event = on_event
+        self.hits = self.misses = self.evictions = 0
+        self.nbytes = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __contains__(self, scene_id: str) -> bool:
+        return scene_id in self._entries
+
+    def get(self, scene_id: str, count: bool = True) -> SceneEntry | None:
+        with self._lock:
+            entry = self._entries.get(scene_id)
+            if entry is not None:
+                self._entries.move_to_end(scene_id)
+            if count:
+                if entry is None:
+                    self.misses += 1
+                else:
+                    self.hits += 1
+        if count:
+            self._on_event("miss" if entry is None else "hit")
+        return entry
+
+    def put(self, scene_id: str, entry: SceneEntry) -> None:
+        with self._lock:
+            self._entries[scene_id] = entry
+            self._entries.move_to_end(scene_id)
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Recount bytes (an entry grew) and evict least-recently-used entries beyond the bound."""
+        evicted = 0
+        with self._lock:
+            self.nbytes = sum(e.nbytes for e in self._entries.values())
+            # The newest entry stays even if it alone exceeds the bound: the request that made it needs it.
+            while self.nbytes > self.max_bytes and len(self._entries) > 1:
+                _, entry = self._entries.popitem(last=False)
+                self.nbytes -= entry.nbytes
+                evicted += 1
+            self.evictions += evicted
+        for _ in range(evicted):
+            self._on_event("eviction")
+
+    def delete(self, scene_id: str) -> bool:
+        with self._lock:
+            entry = self._entries.pop(scene_id, None)
+            if entry is not None:
+                self.nbytes -= entry.nbytes
+        return entry is not None

@@ -1,0 +1,233 @@
+"""The network on the tiny preset: head outputs, prefix reuse, batching, missing modalities, gradients."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from drivepi.clients.wire import FREE_LABEL, GRID_SHAPE, Camera, Scene, WireError
+from drivepi.model import DrivePIConfig, Prediction, PrefixState, SamplingParams, build_model
+from drivepi.model.losses import flow_loss, lm_loss, occupancy_loss
+from drivepi.model.preprocess import preprocess
+
+QUESTION = "What is the safe action of the ego car?"
+TOL = 1e-4
+
+
+def encode(model, scenes: list[Scene]) -> PrefixState:
+    return model.encode(preprocess(scenes, model.config))
+
+
+def max_diff(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.float() - b.float()).abs().max())
+
+
+# ---------------------------------------------------------------------------------------------- heads
+
+
+def test_prefix_state_layout(model, prefix):
+    config, text = model.config, model.config.text_config
+    n = config.num_vision_tokens
+    assert n == 400
+    assert prefix.length == model.prefix_ids.numel()
+    # [system tokens][<|vision|> × N] and nothing after them: the question follows in the decode.
+    vision = (model.prefix_ids == config.vision_token_id).nonzero().flatten()
+    assert vision.tolist() == list(range(model.vision_start, model.vision_start + n))
+    assert model.vision_start + n == prefix.length
+    assert prefix.vision_hidden.shape == (1, n, text.hidden_size)
+    head_dim = text.hidden_size // text.num_attention_heads
+    assert len(prefix.keys) == len(prefix.values) == text.num_hidden_layers
+    for k, v in zip(prefix.keys, prefix.values):
+        assert k.shape == v.shape == (1, text.num_key_value_heads, prefix.length, head_dim)
+    assert prefix.nbytes > 0
+
+
+def test_head_outputs(model, prefix):
+    heads = model.run_heads(prefix, seed=0)
+    assert heads.occupancy.shape == (1, *GRID_SHAPE) and heads.occupancy.dtype == torch.uint8
+    assert int(heads.occupancy.max()) <= FREE_LABEL
+    assert heads.flow.shape == (1, *GRID_SHAPE, 2) and heads.flow.dtype == torch.float32
+    assert torch.isfinite(heads.flow).all()
+    # Free voxels carry no velocity.
+    assert (heads.flow[heads.occupancy == FREE_LABEL] == 0).all()
+    assert heads.trajectory.shape == (1, 1, 6, 2) and heads.trajectory.dtype == torch.float32
+    assert torch.isfinite(heads.trajectory).all()
+
+
+def test_raw_head_outputs(model, scenes):
+    with torch.no_grad():
+        out = model(preprocess(scenes[:1], model.config))
+    assert out["lm_logits"] is None
+    assert out["occupancy"].shape == (1, *GRID_SHAPE, 17)
+    assert out["flow"].shape == (1, *GRID_SHAPE, 2)
+    assert out["features"].shape == (1, model.config.bev_channels, model.config.bev_size, model.config.bev_size)
+    assert all(torch.isfinite(out[k]).all() for k in ("occupancy", "flow", "features"))
+
+
+def test_trajectory_samples_are_seeded(model, prefix):
+    a = model.run_heads(prefix, num_samples=3, seed=7).trajectory
+    b = model.run_heads(prefix, num_samples=3, seed=7).trajectory
+    c = model.run_heads(prefix, num_samples=3, seed=8).trajectory
+    assert a.shape == (1, 3, 6, 2)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+    assert not torch.equal(a[0, 0], a[0, 1])  # samples differ from one another
+
+
+def test_predict(model, scenes):
+    predictions = model.predict(scenes[:2], [QUESTION, None], max_new_tokens=6)
+    assert len(predictions) == 2 and all(isinstance(p, Prediction) for p in predictions)
+    for p in predictions:
+        assert p.occupancy.shape == GRID_SHAPE and p.occupancy.dtype == np.uint8
+        assert p.occupancy.min() >= 0 and p.occupancy.max() <= FREE_LABEL
+        assert p.flow.shape == (*GRID_SHAPE, 2) and p.flow.dtype == np.float32
+        assert p.trajectory.shape == (6, 2) and p.trajectory.dtype == np.float32
+        assert np.isfinite(p.flow).all() and np.isfinite(p.trajectory).all()
+    assert isinstance(predictions[0].answer, str)
+    assert predictions[1].answer is None
+    with pytest.raises(ValueError, match="questions"):
+        model.predict(scenes[:2], [QUESTION])
+
+
+# ---------------------------------------------------------------------------------------------- prefix reuse
+
+
+def test_cached_prefix_matches_full_forward(model, scenes, prefix):
+    """Logits from prefix.cache() + question (+ each generated token) equal one full forward's."""
+    result = model.generate(prefix, QUESTION, SamplingParams(max_new_tokens=4))
+    question = model.question_ids(QUESTION)
+    text = question + result.token_ids
+    vocab = len(model.tokenizer)
+
+    cache = prefix.cache()
+    with torch.no_grad():
+        cached = [model.decode_tokens(torch.tensor([question]), cache)]
+        for token in result.token_ids[:-1]:
+            cached.append(model.decode_tokens(torch.tensor([[token]]), cache))
+        full = model(preprocess(scenes[:1], model.config), torch.tensor([text]))["lm_logits"]
+    assert full.shape == (1, len(text) + 1, model.config.text_config.vocab_size)
+    for step, logits in enumerate(cached):
+        # lm_logits[:, 0] is the last prefix position; after the question's L tokens comes position L.
+        position = len(question) + step
+        assert max_diff(logits[0, :vocab], full[0, position, :vocab]) <= TOL, f"step {step}"
+        if step < len(result.token_ids):
+            assert int(logits[0].argmax()) == result.token_ids[step]
+
+
+def test_prefix_unchanged_by_generate(model, prefix):
+    before = [t.clone() for t in (*prefix.keys, *prefix.values, prefix.vision_hidden)]
+    first = model.generate(prefix, QUESTION, SamplingParams(max_new_tokens=8))
+    model.generate(prefix, "Describe the driving scene.", SamplingParams(max_new_tokens=8, temperature=1.0, seed=3))
+    after = [*prefix.keys, *prefix.values, prefix.vision_hidden]
+    assert all(torch.equal(a, b) for a, b in zip(before, after))
+    # And the next question on the same prefix sees the same prefix: same greedy answer.
+    assert model.generate(prefix, QUESTION, SamplingParams(max_new_tokens=8)).token_ids == first.token_ids
+
+
+def test_batch_of_three_equals_single_runs(model, scenes):
+    batched = encode(model, scenes)
+    batched_heads = model.run_heads(batched, seed=0)
+    singles = [encode(model, [scene]) for scene in scenes]
+    for i, single in enumerate(singles):
+        chosen = batched.select(i)
+        assert max_diff(chosen.vision_hidden, single.vision_hidden) <= TOL
+        for layer in range(len(single.keys)):
+            assert max_diff(chosen.keys[layer], single.keys[layer]) <= TOL
+            assert max_diff(chosen.values[layer], single.values[layer]) <= TOL
+        heads = model.run_heads(single, seed=0)
+        assert max_diff(batched_heads.flow[i], heads.flow[0]) <= TOL
+        # Waypoints are cumulative metres (~30 m at the horizon): the same bound, relative to their size.
+        torch.testing.assert_close(batched_heads.trajectory[i], heads.trajectory[0], rtol=1e-5, atol=TOL)
+        # Labels are an argmax: allow the odd voxel whose top two logits tie within rounding.
+        assert (batched_heads.occupancy[i] != heads.occupancy[0]).float().mean() < 1e-4
+    # Stacking single states back gives a batch the heads accept.
+    stacked = PrefixState.concat(singles)
+    assert stacked.batch_size == 3 and stacked.length == batched.length
+
+
+# ---------------------------------------------------------------------------------------------- generation
+
+
+def test_generation_controls(model, prefix):
+    pieces: list[str] = []
+    params = SamplingParams(max_new_tokens=5, temperature=1.0, top_p=0.9, seed=11)
+    a = model.generate(prefix, QUESTION, params, on_token=lambda token, piece: pieces.append(piece))
+    b = model.generate(prefix, QUESTION, params)
+    assert a.token_ids == b.token_ids and a.text == b.text  # seeded sampling is reproducible
+    assert a.generated_tokens <= 5 and a.finish_reason in ("length", "eos_token")
+    assert "".join(pieces) == a.text
+    assert a.prompt_tokens == prefix.length + len(model.question_ids(QUESTION))
+    with pytest.raises(ValueError, match="single scene"):
+        model.generate(PrefixState.concat([prefix, prefix]), QUESTION)
+
+
+# ---------------------------------------------------------------------------------------------- modalities
+
+
+def test_camera_only_and_lidar_only(model, scene_factory):
+    camera_only = scene_factory(10, lidar=False, cameras=6, ego=False)
+    lidar_only = scene_factory(11, lidar=True, cameras=0)
+    predictions = model.predict([camera_only, lidar_only], [QUESTION, QUESTION], max_new_tokens=4)
+    for p in predictions:
+        assert p.occupancy.shape == GRID_SHAPE and p.occupancy.max() <= FREE_LABEL
+        assert np.isfinite(p.flow).all() and np.isfinite(p.trajectory).all()
+        assert isinstance(p.answer, str)
+    # A missing modality is exact zeros, whatever the scene is batched with.
+    together = encode(model, [camera_only, lidar_only])
+    for i, scene in enumerate((camera_only, lidar_only)):
+        alone = encode(model, [scene])
+        assert max_diff(together.vision_hidden[i : i + 1], alone.vision_hidden) <= TOL
+    # Each modality changes what the model sees.
+    assert max_diff(together.vision_hidden[0], together.vision_hidden[1]) > 1e-3
+
+
+def test_bad_image_bytes_name_the_camera(model, scene_factory):
+    scene = scene_factory(12, cameras=2)
+    good = scene.cameras[1]
+    # A valid JPEG header (so the wire check passes) with the entropy-coded body cut off.
+    scene.cameras[1] = Camera(good.name, good.image[:200], good.intrinsics, good.cam_to_ego)
+    with pytest.raises(WireError) as error:
+        preprocess([scene], model.config)
+    assert error.value.field == "cameras[1].image"
+
+
+# ---------------------------------------------------------------------------------------------- training
+
+
+# Parameters that may legitimately get no gradient from one batch. Embedding tables get sparse row
+# gradients (only the tokens present), but the tensor as a whole is nonzero, so none is needed here.
+NO_GRAD_EXPECTED: set[str] = set()
+
+
+def test_gradients_reach_every_trainable_part(model, scenes):
+    torch.manual_seed(0)
+    config = DrivePIConfig.from_preset("tiny", use_hidden_weighting=True)
+    net = build_model(config, model.tokenizer, seed=1).train()
+    batch = preprocess(scenes[:1], config)
+    answer = model.tokenizer("Go straight.", add_special_tokens=False).input_ids
+    text_ids = torch.tensor([model.question_ids(QUESTION) + answer])
+
+    out = net(batch, text_ids)
+    generator = torch.Generator().manual_seed(0)
+    labels = torch.full((1, *GRID_SHAPE), FREE_LABEL, dtype=torch.long)
+    occupied = torch.rand(labels.shape, generator=generator) < 0.05
+    labels[occupied] = torch.randint(0, FREE_LABEL, (int(occupied.sum()),), generator=generator)
+    flow_target = torch.randn(1, *GRID_SHAPE, 2, generator=generator)
+    lm_labels = torch.cat([torch.tensor([[-100]]), text_ids], dim=1)  # position 0 is the last prefix token
+    target_steps = torch.tensor([[[2.0, 0.0]] * 6])
+    loss = (
+        occupancy_loss(out["occupancy"], labels, lovasz_max_voxels=50_000)["occ"]
+        + flow_loss(out["flow"], flow_target, labels)
+        + lm_loss(out["lm_logits"], lm_labels)
+        + net.heads["action"].loss(out["features"], batch.ego, batch.ego_mask, batch.command, target_steps)
+    )
+    assert torch.isfinite(loss)
+    loss.backward()
+
+    trainable = {name: p for name, p in net.named_parameters() if p.requires_grad}
+    assert net.layer_weights is not None and "layer_weights" in trainable
+    assert any(name.startswith("encoder.camera.") for name in trainable)
+    assert any(name.startswith("encoder.lidar.") for name in trainable)
+    missing = sorted(name for name, p in trainable.items() if p.grad is None or not p.grad.abs().sum() > 0)
+    assert set(missing) == NO_GRAD_EXPECTED, f"no gradient reaches: {missing}"
