@@ -311,6 +311,10 @@ def decode_scene(body: bytes, limits: SceneLimits = SceneLimits()) -> Scene:
 def _decode_points(lidar: Any, limits: SceneLimits) -> np.ndarray:
     if not isinstance(lidar, dict) or "points" not in lidar:
         raise WireError("lidar", "must be a map with 'points'")
+    shape = lidar["points"].get("shape") if isinstance(lidar["points"], dict) else None
+    if isinstance(shape, list) and shape and isinstance(shape[0], int) and shape[0] > limits.max_points:
+        # Said in points, before the generic element-count check would say it in elements.
+        raise WireError("lidar.points", f"{shape[0]} points exceed the limit of {limits.max_points}")
     points = decode_tensor(lidar["points"], "lidar.points", ("float32",), max_elements=limits.max_points * 5)
     if points.ndim != 2 or points.shape[1] != 5:
         raise WireError("lidar.points", f"must have shape [P, 5] (x, y, z, intensity, time_lag), got {list(points.shape)}")

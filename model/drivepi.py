@@ -24,7 +24,7 @@ from torch import nn
 from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase, Qwen2Model
 from transformers import initialization as init
 
-from drivepi.clients.wire import FREE_LABEL, Scene
+from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS, Scene
 
 from . import prompts
 from .config import DrivePIConfig
@@ -216,11 +216,22 @@ class DrivePI(PreTrainedModel):
 
     @torch.no_grad()
     def plan(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> torch.Tensor:
-        """Trajectory samples [B, S, 6, 2] (cumulative ego-frame metres); ``seed`` makes them reproducible."""
+        """Trajectory samples [B, S, 6, 2] (cumulative ego-frame metres); ``seed`` makes them reproducible.
+
+        Each scene's noise comes from its own generator seeded with ``seed``, so a seeded trajectory does
+        not depend on what the scene was batched with (one generator's stream would: torch draws the
+        same seed's normals differently for 12 and for 36 numbers).
+        """
         features = self.bev_decoder(prefix.vision_hidden)
-        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        noise = None
+        if seed is not None:
+            noise = torch.stack([
+                torch.randn(num_samples, NUM_WAYPOINTS, 2, generator=torch.Generator().manual_seed(seed))
+                for _ in range(prefix.batch_size)
+            ])  # (B, S, 6, 2)
         action = self.heads["action"]
-        steps = action(features, prefix.ego.to(features.dtype), prefix.ego_mask, prefix.command, num_samples, generator)
+        steps = action(features, prefix.ego.to(features.dtype), prefix.ego_mask, prefix.command, num_samples,
+                       noise=noise)
         return action.decode(steps)
 
     def run_heads(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> HeadOutputs:

@@ -90,9 +90,12 @@ class ActionDiffusionHead(nn.Module):
             nn.Linear(hidden, hidden), nn.SiLU(),
             nn.Linear(hidden, NUM_WAYPOINTS * 2),
         )
-        self.scheduler = DDIMScheduler(
-            num_train_timesteps=config.diffusion_train_steps, prediction_type="sample", clip_sample=False
-        )
+        # On the CPU whatever the default device: from_pretrained builds modules under "meta", and the
+        # scheduler's tables are plain tensors, not buffers, so nothing would ever materialise them.
+        with torch.device("cpu"):
+            self.scheduler = DDIMScheduler(
+                num_train_timesteps=config.diffusion_train_steps, prediction_type="sample", clip_sample=False
+            )
         # Evenly spaced steps whose last `inference_steps` fall below the truncation point.
         self.scheduler.set_timesteps(config.diffusion_train_steps * config.diffusion_inference_steps // self.truncate_step)
         self.inference_timesteps = [int(t) for t in self.scheduler.timesteps if t < self.truncate_step]
@@ -115,11 +118,14 @@ class ActionDiffusionHead(nn.Module):
         return out.view(-1, NUM_WAYPOINTS, 2)  # (B, 6, 2) clean residual, scaled
 
     def forward(self, features: torch.Tensor, ego: torch.Tensor, ego_mask: torch.Tensor, command: torch.Tensor,
-                num_samples: int = 1, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Sampled per-step displacements [B, S, 6, 2]."""
+                num_samples: int = 1, generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Sampled per-step displacements [B, S, 6, 2]; ``noise`` [B, S, 6, 2] if given, else drawn from ``generator``."""
         condition = self.condition(features, ego, ego_mask, command).repeat_interleave(num_samples, dim=0)
         b = features.shape[0]
-        noise = torch.randn(b * num_samples, NUM_WAYPOINTS, 2, generator=generator, device="cpu").to(features)
+        if noise is None:
+            noise = torch.randn(b, num_samples, NUM_WAYPOINTS, 2, generator=generator, device="cpu")
+        noise = noise.reshape(b * num_samples, NUM_WAYPOINTS, 2).to(features)  # (B·S, 6, 2)
         start = torch.tensor([self.inference_timesteps[0]])
         sample = self.scheduler.add_noise(torch.zeros_like(noise), noise, start)
         for t in self.inference_timesteps:

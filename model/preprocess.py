@@ -38,6 +38,33 @@ class SceneBatch:
     def batch_size(self) -> int:
         return self.ego.shape[0]
 
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (getattr(self, n) for n in self.__dataclass_fields__))
+
+    @staticmethod
+    def collate(batches: list[SceneBatch]) -> SceneBatch:
+        """Join preprocessed batches into one (padding cameras to the most any scene has)."""
+        num_cameras = max(b.camera_mask.shape[1] for b in batches)
+
+        def pad(t: torch.Tensor, fill: torch.Tensor) -> torch.Tensor:
+            missing = num_cameras - t.shape[1]
+            return t if missing == 0 else torch.cat([t, fill.expand(t.shape[0], missing, *fill.shape[2:])], dim=1)
+
+        offsets = torch.tensor([0] + [b.batch_size for b in batches]).cumsum(0)
+        first = batches[0]
+        return SceneBatch(
+            points=torch.cat([b.points for b in batches]),
+            point_batch=torch.cat([b.point_batch + offsets[i] for i, b in enumerate(batches)]),
+            images=torch.cat([pad(b.images, first.images[:1, :1] * 0) for b in batches]),
+            intrinsics=torch.cat([pad(b.intrinsics, torch.eye(3)[None, None]) for b in batches]),
+            cam_to_ego=torch.cat([pad(b.cam_to_ego, torch.eye(4)[None, None]) for b in batches]),
+            camera_mask=torch.cat([pad(b.camera_mask, torch.zeros(1, 1, dtype=torch.bool)) for b in batches]),
+            ego=torch.cat([b.ego for b in batches]),
+            ego_mask=torch.cat([b.ego_mask for b in batches]),
+            command=torch.cat([b.command for b in batches]),
+        )
+
     def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> SceneBatch:
         def move(t: torch.Tensor) -> torch.Tensor:
             return t.to(device, dtype) if dtype is not None and t.is_floating_point() else t.to(device)

@@ -15,11 +15,23 @@ def build_parser() -> argparse.ArgumentParser:
     from drivepi.model.cli import add_commands as add_model_commands
 
     add_model_commands(subparsers)
+    serve = subparsers.add_parser("serve", add_help=False, help="start the HTTP server (see `drivepi serve --help`)")
+    serve.set_defaults(func=run_serve)
     return parser
 
 
+def run_serve(args: argparse.Namespace) -> None:
+    from .server import serve
+    from .settings import Settings
+
+    serve(Settings.from_cli(args.rest))
+
+
 def main(argv: list[str] | None = None) -> None:
-    args = build_parser().parse_args(argv)
+    args, rest = build_parser().parse_known_args(argv)
+    if args.command != "serve" and rest:
+        build_parser().error(f"unrecognized arguments: {' '.join(rest)}")
+    args.rest = rest
     try:
         args.func(args)
     except KeyboardInterrupt:

@@ -27,6 +27,7 @@ import numpy as np
 from drivepi.clients.wire import Scene
 from drivepi.model.drivepi import DrivePI, PrefixState
 from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
+from drivepi.model.preprocess import preprocess
 
 from .errors import BatchFailed, DeadlineExceeded, Draining, EngineError, SceneNotFound
 from .observer import EngineObserver
@@ -126,12 +127,18 @@ class Engine:
     # -------------------------------------------------------------------------------- public API
 
     def add_scene(self, scene_id: str, scene: Scene) -> bool:
-        """Register a decoded scene; returns False if it was already known (uploads are idempotent)."""
+        """Register a decoded scene, preprocessing it in the calling thread (call it off the event loop).
+
+        Returns False if the scene was already known (uploads are idempotent). Raises WireError for an
+        image that does not decode.
+        """
         if self.scheduler.is_draining:
             raise Draining("the server is shutting down; retry on another replica")
         if self.cache.get(scene_id, count=False) is not None:
             return False
-        self.cache.put(scene_id, SceneEntry(scene))
+        num_points = 0 if scene.lidar_points is None else len(scene.lidar_points)
+        entry = SceneEntry(preprocess([scene], self.model.config), num_points, len(scene.cameras), time.time())
+        self.cache.put(scene_id, entry)
         return True
 
     def entry(self, scene_id: str) -> SceneEntry:
@@ -145,7 +152,7 @@ class Engine:
         entry = self.entry(scene_id)
         if entry.prefix is not None:
             return entry.prefix
-        item = PrefillItem(scene_id=scene_id, scene=entry.scene, deadline=deadline)
+        item = PrefillItem(scene_id=scene_id, batch=entry.batch, deadline=deadline)
         return await self._shared(("prefill", scene_id), item)
 
     async def occupancy(self, scene_id: str, deadline: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -255,7 +262,7 @@ class Engine:
             dropped = self.scheduler.drain_dropped()
         for item, error in dropped:
             self.observer.on_rejection(getattr(error, "kind", "dropped")) if isinstance(error, DeadlineExceeded) \
-                else self.observer.on_cancel(type(item).__name__)
+                else self.observer.on_cancel(self.scheduler.kind_of(item))
             item.fail(error)
         if prefills:
             self._run_prefill(prefills)
@@ -269,6 +276,7 @@ class Engine:
     def _run_prefill(self, items: list[PrefillItem]) -> None:
         started = time.monotonic()
         for item in items:
+            item.started = started
             self.observer.on_queue_time("prefill", started - item.submitted)
         try:
             states = self.runner.prefill(items)
@@ -288,6 +296,7 @@ class Engine:
     def _run_heads(self, items: list[HeadsItem]) -> None:
         started = time.monotonic()
         for item in items:
+            item.started = started
             self.observer.on_queue_time("heads", started - item.submitted)
         dense = [item for item in items if item.num_samples == 0]
         try:
@@ -312,7 +321,7 @@ class Engine:
         self.cache.refresh()
 
     def _join(self, sequence: Sequence) -> None:
-        started = time.monotonic()
+        started = sequence.started = time.monotonic()
         self.observer.on_queue_time("decode", started - sequence.submitted)
         try:
             cache, logits = self.runner.start(sequence)
@@ -325,6 +334,7 @@ class Engine:
             return
         self.observer.on_batch("prefill_question", 1, time.monotonic() - started)
         # The first token comes from the question forward itself.
+        self.observer.on_tokens(1)
         if not self._accept(sequence, logits, time.monotonic()):
             self.batch.keep([i for i, s in enumerate(self.batch.sequences) if s is not sequence])
 
@@ -353,6 +363,7 @@ class Engine:
         for i, sequence in enumerate(self.batch.sequences):
             if sequence.cancelled:
                 self.observer.on_cancel("decode")
+                sequence.fail(sequence.cancel_error())  # a caller still iterating gets an end, not a hang
             elif sequence.is_expired(now):
                 self.observer.on_rejection("deadline_exceeded")
                 sequence.fail(DeadlineExceeded("the request deadline passed during generation"))

@@ -9,9 +9,9 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivepi.clients.wire import Scene
 from drivepi.model.drivepi import PrefixState
 from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
+from drivepi.model.preprocess import SceneBatch
 
 from .errors import Cancelled, EngineError
 
@@ -22,6 +22,7 @@ class WorkItem:
 
     future: concurrent.futures.Future = field(default_factory=concurrent.futures.Future)
     submitted: float = field(default_factory=time.monotonic)
+    started: float | None = None  # when the worker took it: queue time = started - submitted
     deadline: float | None = None
     cancelled: bool = False  # set from another thread; a plain bool store is atomic in CPython
 
@@ -40,7 +41,7 @@ class WorkItem:
 @dataclass(eq=False)
 class PrefillItem(WorkItem):
     scene_id: str = ""
-    scene: Scene | None = None
+    batch: SceneBatch | None = None
 
 
 @dataclass(eq=False)

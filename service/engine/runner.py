@@ -13,7 +13,7 @@ import torch
 from transformers import DynamicCache
 
 from drivepi.model.drivepi import DrivePI, PrefixState
-from drivepi.model.preprocess import preprocess
+from drivepi.model.preprocess import SceneBatch
 
 from .requests import HeadsItem, PrefillItem, Sequence
 
@@ -96,7 +96,7 @@ class ModelRunner:
     @torch.inference_mode()
     def prefill(self, items: list[PrefillItem]) -> list[PrefixState]:
         """One batched prefix forward for distinct scenes; one single-scene state each."""
-        batch = preprocess([item.scene for item in items], self.model.config)
+        batch = SceneBatch.collate([item.batch for item in items])
         state = self.model.encode(batch)
         return [state.select(i) for i in range(len(items))]
 

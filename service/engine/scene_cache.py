@@ -1,8 +1,9 @@
-"""The scene cache: per scene id, the decoded scene, its prefix state and its dense head results.
+"""The scene cache: per scene id, the preprocessed scene, its prefix state and its dense head results.
 
-LRU bounded in bytes. The scene itself is kept so an evicted prefix can be recomputed without the
-client; when the whole entry is evicted the scene is gone and the client re-uploads it (ids are
-content hashes, so any replica can rebuild it). Thread-safe: HTTP handlers read it, the worker writes.
+LRU bounded in bytes. Scenes are preprocessed (JPEG decode, resize) by the uploading handler's thread,
+so the worker only ever runs the model. When an entry is evicted the scene is gone and the client
+re-uploads it (ids are content hashes, so any replica can rebuild it). Thread-safe: HTTP handlers
+read it, the worker writes.
 """
 
 from __future__ import annotations
@@ -14,25 +15,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivepi.clients.wire import Scene
 from drivepi.model.drivepi import PrefixState
-
-
-def scene_nbytes(scene: Scene) -> int:
-    points = 0 if scene.lidar_points is None else scene.lidar_points.nbytes
-    return points + sum(len(camera.image) for camera in scene.cameras)
+from drivepi.model.preprocess import SceneBatch
 
 
 @dataclass
 class SceneEntry:
-    scene: Scene
+    batch: SceneBatch  # one scene, preprocessed
+    num_points: int = 0
+    num_cameras: int = 0
+    created: float = 0.0
     prefix: PrefixState | None = None
     occupancy: np.ndarray | None = None  # uint8 [X, Y, Z]
     flow: np.ndarray | None = None  # float16 [X, Y, Z, 2]: what the wire sends, half the memory
     scene_bytes: int = field(init=False)
 
     def __post_init__(self) -> None:
-        self.scene_bytes = scene_nbytes(self.scene)
+        self.scene_bytes = self.batch.nbytes
 
     @property
     def nbytes(self) -> int:
@@ -49,7 +48,7 @@ class SceneCache:
     """Example::
 
         cache = SceneCache(max_bytes=512 << 20)
-        cache.put("ab12…", SceneEntry(scene))
+        cache.put("ab12…", SceneEntry(preprocess([scene], config)))
         entry = cache.get("ab12…")     # counts a hit and makes it most recent
     """
 

@@ -61,7 +61,7 @@ class Scheduler:
             raise Draining("the server is shutting down; retry on another replica")
         queue = self._queue_of(item)
         if len(queue) >= self.config.max_queue:
-            raise Overloaded(f"{self._name_of(item)} queue is full ({self.config.max_queue} waiting)")
+            raise Overloaded(f"{self.kind_of(item)} queue is full ({self.config.max_queue} waiting)")
         queue.append(item)
 
     def _queue_of(self, item: WorkItem) -> deque:
@@ -72,7 +72,8 @@ class Scheduler:
         return self.waiting
 
     @staticmethod
-    def _name_of(item: WorkItem) -> str:
+    def kind_of(item: WorkItem) -> str:
+        """The queue an item belongs to: prefill, heads or decode (the observer's ``kind`` label)."""
         return {PrefillItem: "prefill", HeadsItem: "heads"}.get(type(item), "decode")
 
     def _live(self, queue: deque, now: float) -> None:

@@ -137,8 +137,8 @@ def test_batch_of_three_equals_single_runs(model, scenes):
             assert max_diff(chosen.values[layer], single.values[layer]) <= TOL
         heads = model.run_heads(single, seed=0)
         assert max_diff(batched_heads.flow[i], heads.flow[0]) <= TOL
-        # Waypoints are cumulative metres (~30 m at the horizon): the same bound, relative to their size.
-        torch.testing.assert_close(batched_heads.trajectory[i], heads.trajectory[0], rtol=1e-5, atol=TOL)
+        # Seeded noise is drawn per scene, so the plan does not depend on the batch either.
+        assert max_diff(batched_heads.trajectory[i], heads.trajectory[0]) <= TOL
         # Labels are an argmax: allow the odd voxel whose top two logits tie within rounding.
         assert (batched_heads.occupancy[i] != heads.occupancy[0]).float().mean() < 1e-4
     # Stacking single states back gives a batch the heads accept.

@@ -1,0 +1,128 @@
+"""The FastAPI app, built in a factory whose lifespan loads the model (nothing heavy at import).
+
+Example::
+
+    app = create_app(Settings(port=8000))
+    uvicorn.run(app)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+import uuid
+from contextlib import asynccontextmanager
+
+from fastapi import APIRouter, Depends, FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from .deps import RuntimeDep, require_api_key
+from .errors import install_error_handlers
+from .openapi import ERROR_RESPONSES
+from .routes import answer, infer, scenes, system
+from .runtime import FAILED, READY, WARMING, Runtime
+from .settings import Settings
+
+log = logging.getLogger("drivepi.service")
+access_log = logging.getLogger("drivepi.access")
+
+
+class RequestContextMiddleware:
+    """Request id, timing headers, in-flight count, request metrics and a structured access log.
+
+    Pure ASGI (not BaseHTTPMiddleware) so streamed responses pass through untouched.
+    """
+
+    def __init__(self, app: ASGIApp, runtime: Runtime) -> None:
+        self.app, self.runtime = app, runtime
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        headers = dict(scope.get("headers") or [])
+        request_id = headers.get(b"x-request-id", b"").decode("latin-1")[:128] or uuid.uuid4().hex
+        state = scope.setdefault("state", {})
+        status = 500
+
+        async def send_with_headers(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                extra = [(b"x-request-id", request_id.encode("latin-1")),
+                         (b"x-total-time-ms", f"{(time.perf_counter() - started) * 1000:.2f}".encode())]
+                for key, header in (("queue_s", b"x-queue-time-ms"), ("inference_s", b"x-inference-time-ms")):
+                    if key in state:
+                        extra.append((header, f"{state[key] * 1000:.2f}".encode()))
+                message["headers"] = list(message.get("headers", [])) + extra
+            await send(message)
+
+        self.runtime.inflight += 1
+        try:
+            await self.app(scope, receive, send_with_headers)
+        finally:
+            self.runtime.inflight -= 1
+            elapsed = time.perf_counter() - started
+            route = scope.get("route")
+            endpoint = f"{scope['method']} {getattr(route, 'path', 'unmatched')}"
+            self.runtime.metrics.requests.labels(endpoint, str(status)).inc()
+            self.runtime.metrics.request_duration.labels(endpoint).observe(elapsed)
+            access_log.info(json.dumps({
+                "request_id": request_id, "method": scope["method"], "path": scope["path"], "status": status,
+                "duration_ms": round(elapsed * 1000, 2), "client": (scope.get("client") or ["-"])[0],
+            }))
+
+
+def create_app(settings: Settings | None = None, runtime: Runtime | None = None) -> FastAPI:
+    settings = settings or Settings()
+    runtime = runtime or Runtime(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        try:
+            await asyncio.to_thread(runtime.load)
+            runtime.phase = WARMING
+            if settings.warmup:
+                await runtime.warm_up()
+            runtime.phase = READY
+            log.info("ready: DrivePI %s on %s", runtime.model.config.preset, runtime.model.device)
+        except Exception:
+            runtime.phase = FAILED
+            log.exception("model failed to load")
+            raise
+        yield
+        await runtime.drain()
+        if runtime.engine is not None:
+            runtime.engine.stop()
+
+    app = FastAPI(
+        title="DrivePI Serve",
+        version="1.0.0",
+        description="Driving questions, 3D occupancy, occupancy flow and planned trajectories from one forward pass.",
+        lifespan=lifespan,
+        responses=ERROR_RESPONSES,
+    )
+    app.state.runtime = runtime
+    install_error_handlers(app)
+
+    v1 = APIRouter(dependencies=[Depends(require_api_key)])
+    v1.include_router(scenes.router)
+    v1.include_router(answer.router)
+    v1.include_router(infer.router)
+
+    @v1.get("/v1/models", tags=["system"])
+    async def models(runtime: RuntimeDep) -> dict:
+        """The model card: preset, sizes, classes, grid, dtype, device, trained or not."""
+        return {"object": "list", "data": [system.model_card(runtime)]}
+
+    app.include_router(v1)
+    app.include_router(system.router)
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
+                           allow_headers=["*"])
+    app.add_middleware(RequestContextMiddleware, runtime=runtime)
+    return app

@@ -1,0 +1,73 @@
+"""Dependencies shared by the routers: the runtime, the engine, auth, and body reading."""
+
+from __future__ import annotations
+
+import hmac
+import time
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from .engine import Engine
+from .errors import ApiError
+from .runtime import DRAINING, Runtime
+
+MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
+
+
+def get_runtime(request: Request) -> Runtime:
+    return request.app.state.runtime
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+
+def get_engine(runtime: RuntimeDep) -> Engine:
+    """The engine, or 503 while the server loads, warms up or drains."""
+    if runtime.phase == DRAINING:
+        raise ApiError(503, "draining", "the server is shutting down; retry on another replica", {"Retry-After": "1"})
+    if not runtime.is_ready:
+        raise ApiError(503, "not_ready", f"the server is {runtime.phase}; retry shortly", {"Retry-After": "2"})
+    return runtime.engine
+
+
+EngineDep = Annotated[Engine, Depends(get_engine)]
+
+
+def require_api_key(request: Request, runtime: RuntimeDep) -> None:
+    key = runtime.settings.api_key
+    if key is None:
+        return
+    header = request.headers.get("authorization", "")
+    scheme, _, token = header.partition(" ")
+    # Constant-time comparison, so response timing does not leak how much of a guess was right.
+    if scheme.lower() != "bearer" or not hmac.compare_digest(token.encode(), key.get_secret_value().encode()):
+        raise ApiError(401, "unauthorized", "missing or wrong API key: send 'Authorization: Bearer <key>'",
+                       {"WWW-Authenticate": "Bearer"})
+
+
+def deadline(runtime: RuntimeDep) -> float:
+    """The monotonic time by which this request must be answered."""
+    return time.monotonic() + runtime.settings.request_timeout_s
+
+
+DeadlineDep = Annotated[float, Depends(deadline)]
+
+
+async def read_msgpack_body(request: Request, max_bytes: int) -> bytes:
+    """The raw body of a msgpack request, refusing wrong types (415) and oversized bodies (413) early."""
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if content_type not in MSGPACK_TYPES:
+        raise ApiError(415, "unsupported_media_type", f"send the body as application/msgpack, not {content_type or 'nothing'!r}")
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > max_bytes:
+        raise ApiError(413, "body_too_large", f"body of {declared} bytes exceeds the limit of {max_bytes}")
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > max_bytes:
+            raise ApiError(413, "body_too_large", f"body exceeds the limit of {max_bytes} bytes")
+        chunks.append(chunk)
+    if not size:
+        raise ApiError(400, "malformed_body", "body: is empty; send a msgpack scene")
+    return b"".join(chunks)

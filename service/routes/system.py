@@ -1,0 +1,57 @@
+"""Health, readiness, metrics and the model card."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST
+
+from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE
+
+from ..deps import RuntimeDep
+
+router = APIRouter(tags=["system"])
+
+
+@router.get("/livez")
+async def livez(runtime: RuntimeDep) -> JSONResponse:
+    """Alive unless the engine worker has died (then an orchestrator should restart the process)."""
+    engine = runtime.engine
+    dead = runtime.phase == "failed" or (engine is not None and not engine.is_alive and runtime.phase != "draining")
+    return JSONResponse({"status": "dead" if dead else "alive", "phase": runtime.phase}, status_code=503 if dead else 200)
+
+
+@router.get("/readyz")
+async def readyz(runtime: RuntimeDep) -> JSONResponse:
+    ready = runtime.is_ready
+    return JSONResponse({"status": "ready" if ready else runtime.phase}, status_code=200 if ready else 503)
+
+
+@router.get("/metrics")
+async def metrics(runtime: RuntimeDep) -> Response:
+    stats = runtime.engine.stats() if runtime.engine is not None else None
+    return Response(runtime.metrics.render(stats), media_type=CONTENT_TYPE_LATEST)
+
+
+def model_card(runtime) -> dict:
+    model = runtime.model
+    if model is None:
+        return {"status": runtime.phase}
+    config = model.config
+    text = config.text_config
+    return {
+        "id": f"drivepi-{config.preset}",
+        "preset": config.preset,
+        "trained": bool(config.trained),
+        "device": str(model.device),
+        "dtype": str(model.dtype).removeprefix("torch."),
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "llm": {"hidden_size": text.hidden_size, "layers": text.num_hidden_layers, "heads": text.num_attention_heads,
+                "kv_heads": text.num_key_value_heads, "vocab_size": text.vocab_size},
+        "vision_tokens": config.num_vision_tokens,
+        "prefix_tokens": int(model.prefix_ids.numel()),
+        "grid": {"shape": list(GRID_SHAPE), "voxel_size": VOXEL_SIZE, "range_min": list(RANGE_MIN), "frame": "ego"},
+        "classes": list(CLASSES),
+        "free_label": FREE_LABEL,
+        "trajectory": {"waypoints": 6, "dt": 0.5},
+    }

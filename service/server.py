@@ -1,0 +1,53 @@
+"""Running the app under uvicorn with a graceful SIGTERM: drain first, then exit 0."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+from types import FrameType
+
+import uvicorn
+
+from .app import create_app
+from .runtime import Runtime
+from .settings import Settings
+
+log = logging.getLogger("drivepi.service")
+
+
+class DrainingServer(uvicorn.Server):
+    """On the first SIGTERM/SIGINT: readiness turns 503, new requests get 503, in-flight ones finish
+    (up to the drain timeout), then uvicorn shuts down. A second signal exits at once.
+
+    uvicorn's own handler would close the listening socket at once (new clients then see refused
+    connections, not a 503) and re-raise the signal after shutdown (exit status 143, not 0).
+    """
+
+    def __init__(self, config: uvicorn.Config, runtime: Runtime) -> None:
+        super().__init__(config)
+        self.runtime = runtime
+        self._drain_task: asyncio.Task | None = None
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        if self._drain_task is not None or self.runtime.phase != "ready":
+            self.should_exit = True
+            if self._drain_task is not None:
+                self.force_exit = True
+            return
+        log.info("signal %s: draining", signal.Signals(sig).name)
+        loop = asyncio.get_event_loop()
+        self._drain_task = loop.create_task(self._drain_then_exit())
+
+    async def _drain_then_exit(self) -> None:
+        await self.runtime.drain()
+        self.should_exit = True
+
+
+def serve(settings: Settings) -> None:
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    runtime = Runtime(settings)
+    app = create_app(settings, runtime)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                            access_log=False, timeout_graceful_shutdown=int(settings.drain_timeout_s) + 5)
+    DrainingServer(config, runtime).run()
