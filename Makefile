@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	rm -f $(VENV)/.installed-* && touch $(STAMP)
 
 serve: $(STAMP)
-	$(BIN)/drivepi demo
+	$(BIN)/drivepi serve
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -1,37 +1,27 @@
-"""DrivePI, the model: BEV encoder, spatial projector, Qwen2 backbone, heads, checkpoints, tokenizer.
+"""The DrivePI network, checkpoints, tokenizer, synthetic world, data engine, losses and metrics.
 
-The public names are imported lazily (PEP 562), so ``import drivepi.model.world`` or ``drivepi --help``
-does not pay for torch and transformers.
-
-Example::
-
-    from drivepi.model import load_default
-    model = load_default()
-    prediction = model.predict([scene], ["What is the safe action of the ego car?"])[0]
+Pure PyTorch (the world and metrics are numpy only); knows nothing of HTTP. Heavy imports are lazy,
+so ``import drivepi.model.world`` does not load torch.
 """
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
-_EXPORTS = {
-    "DrivePI": "drivepi",
-    "Prediction": "drivepi",
-    "PrefixState": "drivepi",
-    "HeadOutputs": "drivepi",
-    "DrivePIConfig": "config",
-    "SamplingParams": "generation",
-    "build_model": "checkpoint",
-    "load_model": "checkpoint",
-    "load_default": "checkpoint",
-    "init_from_qwen": "checkpoint",
-}
-
-__all__ = sorted(_EXPORTS)
+__all__ = ["DrivePI", "DrivePIConfig", "Prediction", "load_default", "load_model"]
 
 
 def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    if name in ("load_default", "load_model"):
+        from . import checkpoint
+
+        return getattr(checkpoint, name)
+    if name in ("DrivePI", "Prediction"):
+        from . import drivepi
+
+        return getattr(drivepi, name)
+    if name == "DrivePIConfig":
+        from .config import DrivePIConfig
+
+        return DrivePIConfig
+    raise AttributeError(name)

@@ -1,0 +1,239 @@
+"""The paper's data engine: QA conversations written from ground truth with the exact templates and
+answer formats of ``drivepi.model.prompts`` — occupancy status, occupancy class + velocity, safe action,
+trajectory — and templated scene captions in place of the paper's InternVL3-78B stage.
+
+Positions are drawn half occupied (first a class, uniformly among those present, then one of its voxels)
+and half free (half of those right next to something, so "free" is not just "sky").
+
+Example::
+
+    records = generate_qa(truth, np.random.default_rng(0))
+    records[0]   # {"scene": "scene_00000", "task": "status", "question": "Is the position ...", "answer": "Yes."}
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, MOVABLE_CLASSES
+from drivepi.model import prompts
+from drivepi.model.world.groundtruth import GroundTruth
+
+TASKS = ("status", "class", "action", "trajectory", "caption")
+DIRECTIONS = ("ahead", "ahead-left", "left", "behind-left", "behind", "behind-right", "right", "ahead-right")
+LAYOUT_PHRASES = {"straight": "on a straight road", "intersection": "at a four-way intersection", "t_junction": "at a T-junction"}
+ACTION_PHRASES = ("go straight", "turn left", "turn right", "stop")  # prompts.ACTIONS, inside a sentence
+MOVING_SPEED = 0.2  # m/s above which an agent counts as moving
+PLURALS = {"bus": "buses"}
+
+
+@dataclass(frozen=True)
+class QAConfig:
+    """How many questions of each kind per scene, and what captions mention.
+
+    Example::
+
+        generate_qa(truth, rng, QAConfig(num_status=32, num_class=32))
+    """
+
+    num_status: int = 8
+    num_class: int = 8
+    hard_free: float = 0.5  # share of free positions drawn next to an occupied voxel
+    caption_radius: float = 30.0
+    caption_objects: int = 8
+
+
+# ---------------------------------------------------------------------------------------------- positions
+
+
+def sample_positions(labels: np.ndarray, rng: np.random.Generator, count: int, hard_free: float = 0.5) -> np.ndarray:
+    """Grid indices [count,3]: ``count // 2`` occupied, balanced over the classes present, the rest free."""
+    occupied = np.argwhere(labels != FREE_LABEL)  # [M,3]
+    num_occupied = count // 2 if len(occupied) else 0
+    picks = []
+    if num_occupied:
+        values = labels[tuple(occupied.T)]
+        present = np.unique(values)
+        for label in rng.choice(present, size=num_occupied):
+            members = occupied[values == label]
+            picks.append(members[rng.integers(len(members))])
+    num_free = count - num_occupied
+    num_hard = int(round(num_free * hard_free)) if len(occupied) else 0
+    shape = np.array(GRID_SHAPE)
+    while len(picks) < num_occupied + num_hard:  # a free voxel within two of an occupied one
+        candidates = occupied[rng.integers(len(occupied), size=64)] + rng.integers(-2, 3, size=(64, 3))
+        candidates = candidates[((candidates >= 0) & (candidates < shape)).all(axis=1)]
+        candidates = candidates[labels[tuple(candidates.T)] == FREE_LABEL]
+        picks.extend(candidates[: num_occupied + num_hard - len(picks)])
+    while len(picks) < count:
+        candidates = rng.integers(0, shape, size=(64, 3))
+        candidates = candidates[labels[tuple(candidates.T)] == FREE_LABEL]
+        picks.extend(candidates[: count - len(picks)])
+    return np.array(picks, dtype=np.int64).reshape(-1, 3)
+
+
+# ---------------------------------------------------------------------------------------------- captions
+
+
+@dataclass(frozen=True)
+class CaptionObject:
+    """One agent as a caption names it: class, distance (m) and direction from the ego, speed (m/s)."""
+
+    name: str
+    distance: float
+    direction: str
+    speed: float = 0.0
+
+
+@dataclass(frozen=True)
+class Caption:
+    """What a caption says, as values: :func:`describe` makes it, :func:`format_caption` writes it and
+    :func:`parse_caption` reads it back."""
+
+    ego_speed: float
+    layout: str
+    action: int
+    objects: tuple[CaptionObject, ...] = ()
+    counts: dict[str, int] = field(default_factory=dict)
+    cones: bool = False
+    barriers: bool = False
+
+
+def _speed(value: float) -> float:
+    """Speed as a caption states it: to 0.1 m/s, and 0 for anything not counted as moving."""
+    rounded = round(float(value), 1)
+    return rounded if rounded > MOVING_SPEED else 0.0
+
+
+def _direction(x: float, y: float) -> str:
+    sector = int(np.round(np.arctan2(y, x) / (np.pi / 4))) % 8
+    return DIRECTIONS[sector]
+
+
+def describe(truth: GroundTruth, radius: float = 30.0, max_objects: int = 8) -> Caption:
+    """The caption's content: ego state, road, action, the nearest agents, counts per class."""
+    centres = truth.boxes[:, :2].astype(np.float64)
+    distance = np.linalg.norm(centres, axis=1)
+    speed = np.linalg.norm(truth.boxes[:, 7:9].astype(np.float64), axis=1)
+    order = [index for index in np.argsort(distance, kind="stable") if distance[index] <= radius][:max_objects]
+    objects = tuple(
+        CaptionObject(
+            name=CLASSES[truth.box_labels[index]],
+            distance=round(float(distance[index]), 1),
+            direction=_direction(*centres[index]),
+            speed=_speed(speed[index]),
+        )
+        for index in order
+    )
+    counts = {name: int((truth.box_labels == label).sum()) for label, name in enumerate(MOVABLE_CLASSES)}
+    return Caption(
+        ego_speed=_speed(np.linalg.norm(truth.ego_velocity)),
+        layout=truth.layout,
+        action=int(truth.action),
+        objects=objects,
+        counts={name: count for name, count in counts.items() if count},
+        cones=bool((truth.labels == CLASSES.index("traffic_cone")).any()),
+        barriers=bool((truth.labels == CLASSES.index("barrier")).any()),
+    )
+
+
+def _words(name: str) -> str:
+    return name.replace("_", " ")
+
+
+def _plural(name: str, count: int) -> str:
+    words = _words(name)
+    return words if count == 1 else PLURALS.get(words, words + "s")
+
+
+def format_caption(caption: Caption) -> str:
+    ego = f"driving at {caption.ego_speed:.1f} m/s" if caption.ego_speed > MOVING_SPEED else "standing still"
+    sentences = [f"The ego car is {ego} {LAYOUT_PHRASES[caption.layout]}.", f"It should {ACTION_PHRASES[caption.action]}."]
+    parts = []
+    for item in caption.objects:
+        walker = item.name == "pedestrian"
+        if item.speed:
+            state = f"{'walking' if walker else 'moving'} at {item.speed:.1f} m/s"
+        else:
+            state = "standing" if walker else "parked"
+        parts.append(f"a {_words(item.name)} {item.distance:.1f} m {item.direction}, {state}")
+    sentences.append("Nearby: " + ("; ".join(parts) if parts else "nothing") + ".")
+    counted = [f"{count} {_plural(name, count)}" for name, count in caption.counts.items()]
+    sentences.append("In the grid: " + (", ".join(counted) if counted else "no agents") + ".")
+    statics = [word for word, present in (("Traffic cones", caption.cones), ("barriers", caption.barriers)) if present]
+    if statics:
+        sentences.append(" and ".join(statics).capitalize() + " are on the road.")
+    return " ".join(sentences)
+
+
+_NAMES = {_words(name): name for name in MOVABLE_CLASSES}
+_PLURAL_NAMES = {_plural(name, 2): name for name in MOVABLE_CLASSES}
+_EGO = re.compile(r"The ego car is (?:driving at (\d+\.\d) m/s|standing still) (.+?)\. It should (go straight|turn left|turn right|stop)\.")
+_OBJECT = re.compile(r"a ([a-z ]+?) (\d+\.\d) m ([a-z-]+), (?:(?:moving|walking) at (\d+\.\d) m/s|parked|standing)")
+_COUNT = re.compile(r"(\d+) ([a-z ]+)")
+
+
+def parse_caption(text: str) -> Caption | None:
+    """A caption written by :func:`format_caption` back as values; None when it does not parse."""
+    ego = _EGO.search(text)
+    layouts = {phrase: name for name, phrase in LAYOUT_PHRASES.items()}
+    if ego is None or ego.group(2) not in layouts or "Nearby: " not in text or "In the grid: " not in text:
+        return None
+    nearby = text.split("Nearby: ", 1)[1].split(". In the grid: ", 1)[0]
+    objects = []
+    for part in ([] if nearby.startswith("nothing") else nearby.rstrip(".").split("; ")):
+        match = _OBJECT.fullmatch(part)
+        if match is None or match.group(1) not in _NAMES:
+            return None
+        objects.append(CaptionObject(_NAMES[match.group(1)], float(match.group(2)), match.group(3),
+                                     float(match.group(4)) if match.group(4) else 0.0))
+    counts = {}
+    grid = text.split("In the grid: ", 1)[1].split(".", 1)[0]
+    for count, words in _COUNT.findall(grid):
+        name = _PLURAL_NAMES.get(words) or _NAMES.get(words)
+        if name is None:
+            return None
+        counts[name] = int(count)
+    tail = text.split("In the grid: ", 1)[1]
+    return Caption(
+        ego_speed=float(ego.group(1)) if ego.group(1) else 0.0,
+        layout=layouts[ego.group(2)],
+        action=ACTION_PHRASES.index(ego.group(3)),
+        objects=tuple(objects),
+        counts=counts,
+        cones="Traffic cones" in tail,
+        barriers=re.search(r"\b[Bb]arriers are on the road", tail) is not None,
+    )
+
+
+# ---------------------------------------------------------------------------------------------- QA
+
+
+def trajectory_steps(trajectory: np.ndarray) -> list[tuple[float, float]]:
+    """Cumulative waypoints [6,2] → per-step displacements, as the trajectory answers write them."""
+    steps = np.diff(np.vstack([[0.0, 0.0], np.asarray(trajectory, dtype=np.float64)]), axis=0)
+    return [(float(dx), float(dy)) for dx, dy in steps]
+
+
+def generate_qa(truth: GroundTruth, rng: np.random.Generator, config: QAConfig = QAConfig()) -> list[dict]:
+    """Conversations for one scene: ``{"scene", "task", "question", "answer"}`` records."""
+    records: list[dict] = []
+
+    def add(task: str, question: str, answer: str) -> None:
+        records.append({"scene": truth.name, "task": task, "question": question, "answer": answer})
+
+    for i, j, k in sample_positions(truth.labels, rng, config.num_status, config.hard_free):
+        position = prompts.format_position(int(i), int(j), int(k))
+        add("status", prompts.STATUS_QUESTION.format(pos=position), prompts.format_status(truth.labels[i, j, k] != FREE_LABEL))
+    for i, j, k in sample_positions(truth.labels, rng, config.num_class, config.hard_free):
+        position = prompts.format_position(int(i), int(j), int(k))
+        vx, vy = (float(v) for v in truth.flow[i, j, k])
+        add("class", prompts.CLASS_QUESTION.format(pos=position), prompts.format_class(int(truth.labels[i, j, k]), vx, vy))
+    add("action", prompts.ACTION_QUESTION, prompts.format_action(truth.action))
+    add("trajectory", prompts.TRAJECTORY_QUESTION, prompts.format_trajectory(trajectory_steps(truth.trajectory)))
+    caption = describe(truth, config.caption_radius, config.caption_objects)
+    add("caption", prompts.CAPTION_QUESTION, format_caption(caption))
+    return records
