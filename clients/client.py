@@ -1,0 +1,283 @@
+"""Python clients for DrivePI Serve: :class:`Client` (sync) and :class:`AsyncClient`, httpx underneath.
+
+Both retry 429/503 with backoff, honouring ``Retry-After``, and re-upload a scene transparently on
+404: ids are content hashes, so any replica can rebuild a scene it lost (or never had).
+
+Example::
+
+    with Client("http://localhost:8000") as client:
+        sid = client.upload_scene(scene)
+        print(client.answer(sid, "What is the safe action of the ego car?"))
+        for token in client.answer(sid, "Describe the driving scene.", stream=True):
+            print(token, end="", flush=True)
+        grid = client.occupancy(sid).labels          # uint8 [200, 200, 16]
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import random
+import time
+from collections.abc import AsyncIterator, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+import msgpack
+
+from .wire import Occupancy, Scene, Trajectory, decode_occupancy, encode_scene, scene_id
+
+MSGPACK = "application/msgpack"
+RETRY_STATUSES = (429, 503)
+
+
+class DrivePIError(Exception):
+    """An error answer from the server: ``status``, ``type`` and the server's message."""
+
+    def __init__(self, status: int, type_: str, message: str) -> None:
+        super().__init__(f"{status} {type_}: {message}")
+        self.status, self.type, self.message = status, type_, message
+
+
+@dataclass
+class Answer:
+    text: str
+    finish_reason: str
+    usage: dict[str, int]
+
+
+@dataclass
+class InferResult:
+    scene_id: str
+    occupancy: Occupancy
+    trajectory: Trajectory
+    answer: Answer | None
+
+
+def _raise_for(response: httpx.Response) -> None:
+    if response.is_success:
+        return
+    try:
+        error = response.json()["error"]
+        raise DrivePIError(response.status_code, error["type"], error["message"])
+    except (ValueError, KeyError, TypeError):
+        raise DrivePIError(response.status_code, "http_error", response.text[:200]) from None
+
+
+def _retry_delay(response: httpx.Response, attempt: int, backoff: float) -> float:
+    header = response.headers.get("retry-after")
+    if header is not None and header.replace(".", "", 1).isdigit():
+        return float(header)
+    return backoff * (2**attempt) * (0.5 + random.random())
+
+
+def _answer_body(question: str, stream: bool, params: dict[str, Any]) -> dict[str, Any]:
+    return {"question": question, "stream": stream, **{k: v for k, v in params.items() if v is not None}}
+
+
+def _sse_data(line: str) -> dict[str, Any] | None:
+    if not line.startswith("data:"):
+        return None
+    event = json.loads(line[5:].strip())
+    if "error" in event:
+        raise DrivePIError(200, event.get("error_type", "stream_error"), event["error"])
+    return event
+
+
+def _infer_result(content: bytes) -> InferResult:
+    body = msgpack.unpackb(content, raw=False)
+    answer = body.get("answer")
+    return InferResult(
+        scene_id=body["scene_id"],
+        occupancy=decode_occupancy(body["occupancy"]),
+        trajectory=Trajectory.from_json(body["trajectory"]),
+        answer=Answer(answer["text"], answer["finish_reason"], answer["usage"]) if answer else None,
+    )
+
+
+class _Base:
+    def __init__(self, base_url: str, api_key: str | None, max_retries: int, backoff: float) -> None:
+        self.base_url = base_url.rstrip("/")
+        self.headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.max_retries, self.backoff = max_retries, backoff
+        self._scenes: dict[str, bytes] = {}  # what we uploaded, to re-upload on 404
+
+    def _scene_body(self, scene: Scene | bytes) -> tuple[str, bytes]:
+        body = scene if isinstance(scene, bytes) else encode_scene(scene)
+        sid = scene_id(body)
+        self._scenes[sid] = body
+        return sid, body
+
+
+class Client(_Base):
+    """Synchronous client (see the module docstring)."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 60.0,
+                 max_retries: int = 3, backoff: float = 0.25) -> None:
+        super().__init__(base_url, api_key, max_retries, backoff)
+        self._http = httpx.Client(base_url=self.base_url, headers=self.headers, timeout=timeout)
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _request(self, method: str, path: str, sid: str | None = None, **kwargs: Any) -> httpx.Response:
+        for attempt in range(self.max_retries + 1):
+            response = self._http.request(method, path, **kwargs)
+            if response.status_code == 404 and sid in self._scenes:
+                self._upload(self._scenes[sid])
+                continue
+            if response.status_code in RETRY_STATUSES and attempt < self.max_retries:
+                time.sleep(_retry_delay(response, attempt, self.backoff))
+                continue
+            break
+        _raise_for(response)
+        return response
+
+    def _upload(self, body: bytes) -> dict[str, Any]:
+        return self._request("POST", "/v1/scenes", content=body, headers={"content-type": MSGPACK}).json()
+
+    def upload_scene(self, scene: Scene | bytes) -> str:
+        """Upload a scene (a Scene or encoded bytes); returns its id."""
+        _, body = self._scene_body(scene)
+        return self._upload(body)["scene_id"]
+
+    def answer(self, sid: str, question: str, stream: bool = False, **params: Any) -> str | Iterator[str]:
+        """The answer text, or with ``stream=True`` an iterator of token texts."""
+        if stream:
+            return self._stream(sid, question, params)
+        body = _answer_body(question, False, params)
+        return self._request("POST", f"/v1/scenes/{sid}/answer", sid=sid, json=body).json()["text"]
+
+    def _stream(self, sid: str, question: str, params: dict[str, Any]) -> Iterator[str]:
+        body = _answer_body(question, True, params)
+        for attempt in range(self.max_retries + 1):
+            with self._http.stream("POST", f"/v1/scenes/{sid}/answer", json=body) as response:
+                if response.status_code == 404 and sid in self._scenes:
+                    self._upload(self._scenes[sid])
+                    continue
+                if response.status_code in RETRY_STATUSES and attempt < self.max_retries:
+                    time.sleep(_retry_delay(response, attempt, self.backoff))
+                    continue
+                if not response.is_success:
+                    response.read()
+                    _raise_for(response)
+                for line in response.iter_lines():
+                    event = _sse_data(line)
+                    if event is not None and event.get("token", {}).get("text"):
+                        yield event["token"]["text"]
+                return
+
+    def occupancy(self, sid: str, encoding: str = "sparse", flow: bool = True) -> Occupancy:
+        params = {"encoding": encoding, "flow": str(flow).lower()}
+        response = self._request("GET", f"/v1/scenes/{sid}/occupancy", sid=sid, params=params)
+        return decode_occupancy(response.content)
+
+    def trajectory(self, sid: str, samples: int = 1, seed: int | None = None) -> Trajectory:
+        params = {"samples": samples, **({"seed": seed} if seed is not None else {})}
+        return Trajectory.from_json(self._request("GET", f"/v1/scenes/{sid}/trajectory", sid=sid, params=params).json())
+
+    def infer(self, scene: Scene | bytes, question: str | None = None, **params: Any) -> InferResult:
+        """Every head (and an answer) for a scene in one round trip."""
+        _, body = self._scene_body(scene)
+        request = {"scene": body, **({"question": question} if question else {}), **params}
+        response = self._request("POST", "/v1/infer", content=msgpack.packb(request, use_bin_type=True),
+                                 headers={"content-type": MSGPACK})
+        return _infer_result(response.content)
+
+    def models(self) -> dict[str, Any]:
+        return self._request("GET", "/v1/models").json()["data"][0]
+
+    def health(self) -> bool:
+        """True when the server is ready to serve."""
+        return self._http.get("/readyz").status_code == 200
+
+
+class AsyncClient(_Base):
+    """The asyncio twin of :class:`Client`."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 60.0,
+                 max_retries: int = 3, backoff: float = 0.25) -> None:
+        super().__init__(base_url, api_key, max_retries, backoff)
+        self._http = httpx.AsyncClient(base_url=self.base_url, headers=self.headers, timeout=timeout)
+
+    async def __aenter__(self) -> AsyncClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        await self._http.aclose()
+
+    async def _request(self, method: str, path: str, sid: str | None = None, **kwargs: Any) -> httpx.Response:
+        for attempt in range(self.max_retries + 1):
+            response = await self._http.request(method, path, **kwargs)
+            if response.status_code == 404 and sid in self._scenes:
+                await self._upload(self._scenes[sid])
+                continue
+            if response.status_code in RETRY_STATUSES and attempt < self.max_retries:
+                await asyncio.sleep(_retry_delay(response, attempt, self.backoff))
+                continue
+            break
+        _raise_for(response)
+        return response
+
+    async def _upload(self, body: bytes) -> dict[str, Any]:
+        return (await self._request("POST", "/v1/scenes", content=body, headers={"content-type": MSGPACK})).json()
+
+    async def upload_scene(self, scene: Scene | bytes) -> str:
+        _, body = self._scene_body(scene)
+        return (await self._upload(body))["scene_id"]
+
+    async def answer(self, sid: str, question: str, **params: Any) -> str:
+        body = _answer_body(question, False, params)
+        return (await self._request("POST", f"/v1/scenes/{sid}/answer", sid=sid, json=body)).json()["text"]
+
+    async def stream_answer(self, sid: str, question: str, **params: Any) -> AsyncIterator[str]:
+        """Token texts as they are generated (re-uploads on 404, retries 429/503 before the stream starts)."""
+        body = _answer_body(question, True, params)
+        for attempt in range(self.max_retries + 1):
+            async with self._http.stream("POST", f"/v1/scenes/{sid}/answer", json=body) as response:
+                if response.status_code == 404 and sid in self._scenes:
+                    await self._upload(self._scenes[sid])
+                    continue
+                if response.status_code in RETRY_STATUSES and attempt < self.max_retries:
+                    await asyncio.sleep(_retry_delay(response, attempt, self.backoff))
+                    continue
+                if not response.is_success:
+                    await response.aread()
+                    _raise_for(response)
+                async for line in response.aiter_lines():
+                    event = _sse_data(line)
+                    if event is not None and event.get("token", {}).get("text"):
+                        yield event["token"]["text"]
+                return
+
+    async def occupancy(self, sid: str, encoding: str = "sparse", flow: bool = True) -> Occupancy:
+        params = {"encoding": encoding, "flow": str(flow).lower()}
+        return decode_occupancy((await self._request("GET", f"/v1/scenes/{sid}/occupancy", sid=sid, params=params)).content)
+
+    async def trajectory(self, sid: str, samples: int = 1, seed: int | None = None) -> Trajectory:
+        params = {"samples": samples, **({"seed": seed} if seed is not None else {})}
+        response = await self._request("GET", f"/v1/scenes/{sid}/trajectory", sid=sid, params=params)
+        return Trajectory.from_json(response.json())
+
+    async def infer(self, scene: Scene | bytes, question: str | None = None, **params: Any) -> InferResult:
+        _, body = self._scene_body(scene)
+        request = {"scene": body, **({"question": question} if question else {}), **params}
+        response = await self._request("POST", "/v1/infer", content=msgpack.packb(request, use_bin_type=True),
+                                       headers={"content-type": MSGPACK})
+        return _infer_result(response.content)
+
+    async def models(self) -> dict[str, Any]:
+        return (await self._request("GET", "/v1/models")).json()["data"][0]
+
+    async def health(self) -> bool:
+        return (await self._http.get("/readyz")).status_code == 200

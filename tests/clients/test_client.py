@@ -1,0 +1,106 @@
+"""The Python clients against a real server: typed results, streaming, re-upload on 404, retries on 429."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import subprocess
+import sys
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from drivepi.clients.client import AsyncClient, Client, DrivePIError
+from drivepi.clients.wire import GRID_SHAPE, Ego, Scene, encode_scene, scene_id
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server_url():
+    port = _free_port()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "drivepi.service", "--port", str(port), "--no-warmup", "--log-level", "warning",
+         "--max-running", "1", "--max-queue", "1"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    else:
+        process.kill()
+        pytest.fail("server did not become ready")
+    yield url
+    process.terminate()
+    process.wait(timeout=30)
+
+
+def _scene(seed: int) -> Scene:
+    rng = np.random.default_rng(seed)
+    points = (rng.standard_normal((4000, 5)) * 8).astype(np.float32)
+    points[:, 4] = np.abs(points[:, 4]) / 40
+    return Scene(lidar_points=points, ego=Ego(velocity=(4.0, 0.0), command="straight"))
+
+
+def test_client_session(server_url):
+    scene = _scene(0)
+    with Client(server_url) as client:
+        sid = client.upload_scene(scene)
+        assert sid == scene_id(encode_scene(scene))
+        text = client.answer(sid, "What is the safe action of the ego car?", max_new_tokens=4)
+        tokens = list(client.answer(sid, "What is the safe action of the ego car?", stream=True, max_new_tokens=4))
+        assert "".join(tokens) == text  # greedy: the stream spells the same answer
+        occupancy = client.occupancy(sid)
+        assert occupancy.labels.shape == GRID_SHAPE and occupancy.flow.shape == (*GRID_SHAPE, 2)
+        trajectory = client.trajectory(sid, samples=2, seed=3)
+        assert trajectory.waypoints.shape == (6, 2) and trajectory.samples.shape == (2, 6, 2)
+        assert client.models()["preset"] == "tiny"
+        assert client.health()
+
+
+def test_reupload_on_404(server_url):
+    scene = _scene(1)
+    with Client(server_url) as client:
+        sid = client.upload_scene(scene)
+        assert httpx.delete(f"{server_url}/v1/scenes/{sid}").status_code == 204
+        assert client.answer(sid, "Describe the driving scene.", max_new_tokens=2)  # re-uploaded transparently
+        with pytest.raises(DrivePIError) as error:
+            Client(server_url).answer("0" * 64, "Describe the driving scene.")  # never uploaded: a real 404
+        assert error.value.status == 404 and error.value.type == "scene_not_found"
+
+
+def test_infer_one_round_trip(server_url):
+    with Client(server_url) as client:
+        result = client.infer(_scene(2), "What is the safe action of the ego car?", max_new_tokens=3)
+    assert result.occupancy.labels.shape == GRID_SHAPE
+    assert result.trajectory.waypoints.shape == (6, 2)
+    assert result.answer is not None and result.answer.usage["completion_tokens"] <= 3
+
+
+def test_async_client_retries_429(server_url):
+    """One decode slot and a queue of one: a burst overflows, and the client's retries absorb the 429s."""
+    async def main() -> list[str]:
+        async with AsyncClient(server_url, max_retries=30, backoff=0.05) as client:
+            sid = await client.upload_scene(_scene(3))
+            streamed = [token async for token in client.stream_answer(sid, "Describe the driving scene.", max_new_tokens=2)]
+            assert streamed
+            return await asyncio.gather(*[client.answer(sid, "Describe the driving scene.", max_new_tokens=8)
+                                          for _ in range(6)])
+
+    answers = asyncio.run(main())
+    assert len(answers) == 6 and len(set(answers)) == 1
+    metrics = httpx.get(f"{server_url}/metrics").text
+    rejected = [line for line in metrics.splitlines() if line.startswith('drivepi_rejections_total{reason="overloaded"}')]
+    assert rejected and float(rejected[0].split()[-1]) > 0  # the burst really was refused, then retried
