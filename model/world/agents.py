@@ -37,20 +37,22 @@ SLOTS = {
     "motorcycle": {"lane": 0.6, "parked": 0.25, "sidewalk_parked": 0.15},
     "pedestrian": {"walking": 0.55, "standing": 0.3, "crossing": 0.15},
 }
-REACH = 65.0  # m along each road around the ego where traffic is placed
+Size = tuple[float, float, float]
+Proposal = tuple[list[float], tuple[float, float]]
+REACH = 60.0  # m along each road around the ego where traffic is placed
 ATTEMPTS = 12
 
 
-def class_size(rng: np.random.Generator | None, name: str) -> tuple[float, float, float]:
+def class_size(rng: np.random.Generator | None, name: str) -> Size:
     """A size (length, width, height) for class ``name``: its mean, or a draw around it."""
-    mean, spread, _, _ = CLASS_STATS.get(name, ((0.41, 0.41, 1.0), (0, 0, 0), (0, 0), 0.0))
+    mean, spread, _, _ = CLASS_STATS[name]
     if rng is None:
         return mean
     draw = np.asarray(mean) + np.asarray(spread) * rng.normal(size=3)
     return tuple(float(v) for v in np.clip(draw, 0.7 * np.asarray(mean), 1.4 * np.asarray(mean)))
 
 
-def _lane_row(lane: Lane, along: float, lateral: float, size: tuple[float, float, float], yaw_noise: float) -> tuple[list[float], float]:
+def _lane_row(lane: Lane, along: float, lateral: float, size: Size, yaw_noise: float) -> tuple[list[float], float]:
     heading = (0.0 if lane.direction > 0 else np.pi) if lane.axis == 0 else lane.direction * np.pi / 2
     yaw = heading + yaw_noise
     x, y = (along, lane.offset + lateral) if lane.axis == 0 else (lane.offset + lateral, along)
@@ -68,7 +70,8 @@ def _along(rng: np.random.Generator, lane: Lane, around: np.ndarray) -> float:
 
 
 class _Traffic:
-    """Slot generators for one scene; ``propose`` returns (row, velocity) or None."""
+    """Slot generators for one scene: ``propose`` returns a box row (x, y, z, l, w, h, yaw) in the map
+    frame and a velocity, to be tried against the placer."""
 
     def __init__(self, rng: np.random.Generator, roads: RoadLayout, around: np.ndarray) -> None:
         self.rng, self.roads, self.around = rng, roads, around
@@ -77,14 +80,14 @@ class _Traffic:
         self.kerb = [lane for lane in self.drive if lane.is_outer]
         self.parking = [lane for lane in lanes if lane.kind == "parking"]
 
-    def _moving(self, lane: Lane, size, speed_range, lateral: float = 0.0):
+    def _moving(self, lane: Lane, size: Size, speed_range: tuple[float, float], lateral: float = 0.0) -> Proposal:
         rng = self.rng
         row, yaw = _lane_row(lane, _along(rng, lane, self.around), lateral + rng.normal(0, 0.2), size,
                              np.deg2rad(rng.normal(0, 1.5)))
         speed = float(rng.uniform(*speed_range))
         return row, (speed * np.cos(yaw), speed * np.sin(yaw))
 
-    def _parked(self, size):
+    def _parked(self, size: Size) -> Proposal:
         rng = self.rng
         if self.parking:
             lane = self.parking[int(rng.integers(len(self.parking)))]
@@ -96,7 +99,7 @@ class _Traffic:
                            np.deg2rad(rng.normal(0, 3)))
         return row, (0.0, 0.0)
 
-    def _sidewalk(self, size, speed: float, heading_noise: float):
+    def _sidewalk(self, size: Size, speed: float, heading_noise: float) -> Proposal:
         """A spot on a main-road or cross-road sidewalk; moving along it when ``speed`` > 0."""
         rng, roads = self.rng, self.roads
         side = int(rng.choice([-1, 1]))
@@ -115,7 +118,7 @@ class _Traffic:
         yaw += heading_noise
         return [x, y, size[2] / 2, size[0], size[1], size[2], yaw], (speed * np.cos(yaw), speed * np.sin(yaw))
 
-    def propose(self, name: str, slot: str, size):
+    def propose(self, name: str, slot: str, size: Size) -> Proposal:
         rng, roads = self.rng, self.roads
         speeds = CLASS_STATS[name][2]
         if slot in ("lane", "tractor"):

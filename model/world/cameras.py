@@ -68,7 +68,7 @@ def camera_rig(config: CameraConfig) -> CameraRig:
         cam_to_ego[:3, :3], cam_to_ego[:3, 3] = rotation, position
         f = focal * scale
         camera = np.array([[f, 0.0, config.width / 2], [0.0, f, config.height / 2], [0.0, 0.0, 1.0]])
-        rays = np.stack([(u - camera[0, 2]) / f, (v - camera[1, 2]) / f, np.ones_like(u)], axis=-1).reshape(-1, 3)
+        rays = np.stack([(u - camera[0, 2]) / f, (v - camera[1, 2]) / f, np.ones_like(u)], axis=-1).reshape(-1, 3)  # [H*W,3]
         rays = rotate(rotation, rays)  # [H*W,3] ego frame
         intrinsics.append(camera)
         extrinsics.append(cam_to_ego)
@@ -147,10 +147,10 @@ def render_image(world: World, rig: CameraRig, index: int, config: CameraConfig)
     labels, paint = world.ground.classify(points[:, 0], points[:, 1])
     shade = np.float32(0.55 + 0.45 * max(float(world.sun[2]), 0.0))
     colour[ground] = np.where(paint[:, None], PAINT, CLASS_COLORS[labels]) * shade
-    hit = np.concatenate([on_box, ground])
-    haze = (1.0 - np.exp(-hits.distance[hit] / 150.0))[:, None]  # aerial perspective
-    colour[hit] = colour[hit] * (1 - haze) + HAZE * haze
-    return np.clip(colour, 0, 255).astype(np.uint8).reshape(config.height, config.width, 3)
+    # Aerial perspective: far surfaces fade towards the haze colour (the sky, at infinite distance, keeps its own).
+    haze = np.where(np.isfinite(hits.distance), 1.0 - np.exp(-np.minimum(hits.distance, config.far) / 150.0), 0.0)
+    colour += (HAZE - colour) * haze[:, None].astype(np.float32)
+    return np.clip(colour, 0, 255).astype(np.uint8).reshape(config.height, config.width, 3)  # [H,W,3]
 
 
 def encode_jpeg(image: np.ndarray, quality: int) -> bytes:

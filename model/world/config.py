@@ -88,8 +88,10 @@ class AgentSpec:
     size: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        if self.label not in CLASSES[:10]:
-            raise ValueError(f"AgentSpec.label must be an object class {list(CLASSES[:10])}, got {self.label!r}")
+        if self.label not in MOVABLE_CLASSES:
+            raise ValueError(f"AgentSpec.label must be a movable class {list(MOVABLE_CLASSES)}, got {self.label!r}")
+        if self.size is not None and (len(self.size) != 3 or min(self.size) <= 0):
+            raise ValueError("AgentSpec.size must be three positive lengths (length, width, height)")
 
 
 @dataclass(frozen=True)
@@ -104,7 +106,7 @@ class WorldConfig:
     lidar: LidarConfig = field(default_factory=LidarConfig)
     cameras: CameraConfig = field(default_factory=CameraConfig)
     layouts: tuple[str, ...] = LAYOUTS
-    num_agents: tuple[int, int] = (25, 45)
+    num_agents: tuple[int, int] = (30, 50)
     every_class: bool = True
     extra_agents: tuple[AgentSpec, ...] = ()
     with_lidar: bool = True

@@ -63,16 +63,24 @@ def sample_positions(labels: np.ndarray, rng: np.random.Generator, count: int, h
     num_free = count - num_occupied
     num_hard = int(round(num_free * hard_free)) if len(occupied) else 0
     shape = np.array(GRID_SHAPE)
-    while len(picks) < num_occupied + num_hard:  # a free voxel within two of an occupied one
-        candidates = occupied[rng.integers(len(occupied), size=64)] + rng.integers(-2, 3, size=(64, 3))
-        candidates = candidates[((candidates >= 0) & (candidates < shape)).all(axis=1)]
-        candidates = candidates[labels[tuple(candidates.T)] == FREE_LABEL]
-        picks.extend(candidates[: num_occupied + num_hard - len(picks)])
-    while len(picks) < count:
-        candidates = rng.integers(0, shape, size=(64, 3))
-        candidates = candidates[labels[tuple(candidates.T)] == FREE_LABEL]
-        picks.extend(candidates[: count - len(picks)])
-    return np.array(picks, dtype=np.int64).reshape(-1, 3)
+
+    def near_occupied() -> np.ndarray:  # within two voxels of an occupied one
+        return occupied[rng.integers(len(occupied), size=64)] + rng.integers(-2, 3, size=(64, 3))
+
+    def anywhere() -> np.ndarray:
+        return rng.integers(0, shape, size=(64, 3))
+
+    for propose, wanted in ((near_occupied, num_occupied + num_hard), (anywhere, count)):
+        for _ in range(1000):  # rejection sampling; bounded so that a full grid cannot hang it
+            if len(picks) >= wanted:
+                break
+            candidates = propose()
+            candidates = candidates[((candidates >= 0) & (candidates < shape)).all(axis=1)]
+            candidates = candidates[labels[tuple(candidates.T)] == FREE_LABEL]
+            picks.extend(candidates[: wanted - len(picks)])
+    if len(picks) < count:
+        raise ValueError(f"the grid has too few free voxels to sample {num_free} free positions")
+    return np.array(picks, dtype=np.int64).reshape(-1, 3)  # [count,3]
 
 
 # ---------------------------------------------------------------------------------------------- captions

@@ -85,15 +85,15 @@ class EgoMotion:
 
     @property
     def map_from_ego(self) -> np.ndarray:
+        """[3,3] pose of the ego frame (the ego at t = 0) in the map frame."""
         return pose_matrix(*self.path.poses(np.array([self.arc_now]))[0])
 
     def poses_at(self, times: np.ndarray | float) -> np.ndarray:
         """Ego poses (x, y, yaw) [N,3] at ``times`` (s), in the ego frame at t = 0."""
         arcs = self.arc_now + travelled(np.atleast_1d(times), self.speed, self.accel)
-        poses = self.path.poses(arcs)
-        ego_from_map = np.linalg.inv(self.map_from_ego)
-        xy = apply_pose(ego_from_map, poses[:, :2])
-        return np.column_stack([xy, wrap_angle(poses[:, 2] - self.path.poses(np.array([self.arc_now]))[0, 2])])
+        poses = self.path.poses(np.concatenate([[self.arc_now], arcs]))  # [1+N,3], row 0 is now
+        ego_from_map = np.linalg.inv(pose_matrix(*poses[0]))
+        return np.column_stack([apply_pose(ego_from_map, poses[1:, :2]), wrap_angle(poses[1:, 2] - poses[0, 2])])
 
     @property
     def trajectory(self) -> np.ndarray:

@@ -46,7 +46,7 @@ class Boxes:
         tints: list[float] | np.ndarray | None = None,
     ) -> Boxes:
         """Boxes from rows ``(x, y, z, length, width, height, yaw)``."""
-        table = np.asarray(rows, dtype=np.float64).reshape(-1, 7)
+        table = np.asarray(rows, dtype=np.float64).reshape(-1, 7)  # [N,7]
         count = len(table)
         return cls(
             centers=table[:, :3].copy(),
@@ -59,12 +59,6 @@ class Boxes:
 
     def __len__(self) -> int:
         return len(self.labels)
-
-    @staticmethod
-    def concat(parts: list[Boxes]) -> Boxes:
-        if not parts:
-            return Boxes.empty()
-        return Boxes(*(np.concatenate([getattr(p, name) for p in parts]) for name in _FIELDS))
 
     def select(self, index: np.ndarray) -> Boxes:
         return Boxes(*(getattr(self, name)[index] for name in _FIELDS))
@@ -143,15 +137,6 @@ def footprints_overlap(corners: np.ndarray, others: np.ndarray) -> np.ndarray:
     other = np.einsum("mad,mcd->mac", axes, others)
     apart = (own.max(-1) < other.min(-1)) | (other.max(-1) < own.min(-1))  # [M,4]
     return ~apart.any(axis=1)
-
-
-def boxes_overlap(box: Boxes, others: Boxes, margin: float = 0.0) -> np.ndarray:
-    """3D overlap of the single box ``box`` with each of ``others`` (footprints grown by ``margin``)."""
-    grown = box.sizes[:, :2] + 2 * margin
-    corners = footprint_corners(box.centers[:, :2], grown, box.yaws)[0]
-    flat = footprints_overlap(corners, others.corners_xy())
-    vertical = (box.bottoms()[0] < others.tops()) & (others.bottoms() < box.tops()[0])
-    return flat & vertical
 
 
 def range_pairs(low_u: np.ndarray, high_u: np.ndarray, low_v: np.ndarray, high_v: np.ndarray):

@@ -125,7 +125,7 @@ def build_ground_truth(world: World, name: str, seed: int, lidar_origins: np.nda
         action=ego.action,
         boxes=table.astype(np.float32),
         box_labels=agents.labels.astype(np.uint8),
-        lidar_origins=np.asarray(lidar_origins, dtype=np.float32).reshape(-1, 3),
+        lidar_origins=np.asarray(lidar_origins, dtype=np.float32).reshape(-1, 3),  # [S,3]
         ego_velocity=np.array([ego.speed, 0.0], dtype=np.float32),
     )
 

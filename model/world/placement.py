@@ -27,11 +27,14 @@ class BoxPlacer:
         self._velocities: list[tuple[float, float]] = []
         self._tints: list[float] = []
         self._corners = np.zeros((0, 4, 2))
+        self._circles = np.zeros((0, 3))  # bounding circle (x, y, radius) of each placed footprint
         self._bottoms = np.zeros(0)
         self._tops = np.zeros(0)
         self._sweep = sweep
-        self._clear = keep_clear if keep_clear is not None else Boxes.empty()
-        self._clear_corners = self._clear.corners_xy()
+        clear = keep_clear if keep_clear is not None else Boxes.empty()
+        self._clear_corners = clear.corners_xy()
+        self._clear_circles = _circles(self._clear_corners)
+        self._clear_tops = clear.tops()
 
     def __len__(self) -> int:
         return len(self._rows)
@@ -52,11 +55,12 @@ class BoxPlacer:
         grown[4] += 2 * margin
         corners = self._swept(grown, velocity)
         bottom, top = row[2] - row[5] / 2, row[2] + row[5] / 2
-        hits = footprints_overlap(corners, self._corners) & (bottom < self._tops) & (self._bottoms < top)
-        if hits.any():
+        circle = _circles(corners[None])[0]
+        placed = _near(circle, self._circles) & (bottom < self._tops) & (self._bottoms < top)
+        if footprints_overlap(corners, self._corners[placed]).any():
             return True
-        clear = self._clear
-        return bool((footprints_overlap(corners, self._clear_corners) & (bottom < clear.tops())).any())
+        corridor = _near(circle, self._clear_circles) & (bottom < self._clear_tops)
+        return bool(footprints_overlap(corners, self._clear_corners[corridor]).any())
 
     def add(
         self,
@@ -75,7 +79,9 @@ class BoxPlacer:
         self._labels.append(int(label))
         self._velocities.append((float(velocity[0]), float(velocity[1])))
         self._tints.append(float(tint))
-        self._corners = np.concatenate([self._corners, self._swept(row, velocity)[None]])
+        swept = self._swept(row, velocity)[None]
+        self._corners = np.concatenate([self._corners, swept])
+        self._circles = np.concatenate([self._circles, _circles(swept)])
         self._bottoms = np.append(self._bottoms, row[2] - row[5] / 2)
         self._tops = np.append(self._tops, row[2] + row[5] / 2)
         return True
@@ -85,3 +91,14 @@ class BoxPlacer:
         if len(self._rows) <= start:
             return Boxes.empty()
         return Boxes.from_rows(self._rows[start:], self._labels[start:], self._velocities[start:], self._tints[start:])
+
+
+def _circles(corners: np.ndarray) -> np.ndarray:
+    """Bounding circles (x, y, radius) [M,3] of footprints [M,4,2]."""
+    centres = corners.mean(axis=1)
+    return np.column_stack([centres, np.linalg.norm(corners - centres[:, None], axis=-1).max(axis=1)])
+
+
+def _near(circle: np.ndarray, circles: np.ndarray) -> np.ndarray:
+    """Cheap pre-test before the separating-axis one: which bounding circles meet ``circle``."""
+    return np.hypot(circles[:, 0] - circle[0], circles[:, 1] - circle[1]) <= circle[2] + circles[:, 2]

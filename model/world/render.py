@@ -8,14 +8,11 @@ from __future__ import annotations
 
 import io
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from drivepi.clients.wire import FREE_LABEL, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE, Scene
-
-if TYPE_CHECKING:
-    from drivepi.model.world.groundtruth import GroundTruth
+from drivepi.model.world.groundtruth import GROUND_LEVEL, GroundTruth
 
 # nuScenes-lidarseg colours for the 16 OpenOcc classes, and white for free (index 16).
 CLASS_COLORS = np.array(
@@ -47,14 +44,15 @@ def _draw_line(image: np.ndarray, start: np.ndarray, end: np.ndarray, colour: tu
 
 
 def bev_image(truth: GroundTruth, scale: int = 3, arrow_stride: int = 3) -> np.ndarray:
-    """Top-most non-free voxel per column in class colour (darker when lower), flow arrows for moving
+    """Top-most non-free voxel per column in class colour (objects darker when lower), flow arrows for moving
     voxels (0.5 s of motion), the ego box and its 3 s trajectory. uint8 [200·scale, 200·scale, 3]."""
     labels = truth.labels
     occupied = labels != FREE_LABEL
     top = GRID_SHAPE[2] - 1 - np.argmax(occupied[:, :, ::-1], axis=2)  # [X,Y] highest occupied level
     column = np.take_along_axis(labels, top[..., None], axis=2)[..., 0]
     column[~occupied.any(axis=2)] = FREE_LABEL
-    shade = np.where(column == FREE_LABEL, 1.0, 0.55 + 0.45 * top / (GRID_SHAPE[2] - 1))
+    # The ground layer keeps its colour; objects darken towards their base so heights read at a glance.
+    shade = np.where((column == FREE_LABEL) | (top <= GROUND_LEVEL), 1.0, 0.6 + 0.4 * top / (GRID_SHAPE[2] - 1))
     colour = (CLASS_COLORS[column] * shade[..., None]).astype(np.uint8)[::-1, ::-1]  # rows: x down→up
     image = np.repeat(np.repeat(colour, scale, axis=0), scale, axis=1)
 

@@ -1,0 +1,165 @@
+"""Data engine, world files, CLI and pictures of the synthetic world."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import io
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from drivepi.clients import wire
+from drivepi.clients.wire import FREE_LABEL
+from drivepi.model import prompts
+from drivepi.model.world import WorldConfig, generate_scene, load_ground_truth, save_ground_truth
+from drivepi.model.world.dataengine import (
+    QAConfig,
+    describe,
+    format_caption,
+    generate_qa,
+    parse_caption,
+    sample_positions,
+)
+from drivepi.model.world.files import (
+    add_world_arguments,
+    load_world,
+    run_world,
+    scene_seed,
+    world_command,
+    write_world,
+)
+from drivepi.model.world.render import CLASS_COLORS, bev_image, contact_sheet
+
+
+@pytest.fixture(scope="module")
+def truths():
+    return [generate_scene(seed, WorldConfig(with_cameras=False), name=f"scene_{seed:05d}")[1] for seed in (0, 1, 2)]
+
+
+def check_answer(record: dict, truth) -> None:
+    """The answer parses back to exactly the ground truth it was written from."""
+    task, answer = record["task"], record["answer"]
+    positions = prompts.parse_positions(record["question"])
+    if task == "status":
+        (position,) = positions
+        assert prompts.parse_status(answer) == (truth.labels[position] != FREE_LABEL)
+    elif task == "class":
+        (position,) = positions
+        parsed = prompts.parse_class(answer)
+        assert parsed is not None and parsed.label == truth.labels[position]
+        np.testing.assert_allclose([parsed.vx, parsed.vy], truth.flow[position], atol=0.005 + 1e-6)
+    elif task == "action":
+        assert prompts.parse_action(answer) == truth.action
+    elif task == "trajectory":
+        steps = prompts.parse_trajectory(answer)
+        assert steps is not None
+        np.testing.assert_allclose(np.cumsum(steps, axis=0), truth.trajectory, atol=6 * 0.005 + 1e-5)
+    elif task == "caption":
+        assert parse_caption(answer) == describe(truth)
+    else:
+        raise AssertionError(f"unknown task {task}")
+
+
+def test_every_answer_parses_back_to_its_ground_truth(truths):
+    for truth in truths:
+        records = generate_qa(truth, np.random.default_rng(0), QAConfig(num_status=24, num_class=24))
+        assert collections.Counter(r["task"] for r in records) == {"status": 24, "class": 24, "action": 1,
+                                                                     "trajectory": 1, "caption": 1}
+        for record in records:
+            assert record["scene"] == truth.name
+            check_answer(record, truth)
+
+
+def test_questions_use_the_exact_templates(truths):
+    records = generate_qa(truths[0], np.random.default_rng(1))
+    templates = {"status": prompts.STATUS_QUESTION, "class": prompts.CLASS_QUESTION}
+    for record in records:
+        if record["task"] in templates:
+            (position,) = prompts.parse_positions(record["question"])
+            assert record["question"] == templates[record["task"]].format(pos=prompts.format_position(*position))
+    fixed = {r["task"]: r["question"] for r in records if r["task"] in ("action", "trajectory", "caption")}
+    assert fixed == {"action": prompts.ACTION_QUESTION, "trajectory": prompts.TRAJECTORY_QUESTION,
+                     "caption": prompts.CAPTION_QUESTION}
+
+
+def test_positions_are_balanced_between_occupied_and_free_and_across_classes(truths):
+    labels = truths[0].labels
+    positions = sample_positions(labels, np.random.default_rng(0), 400)
+    values = labels[tuple(positions.T)]
+    assert (values != FREE_LABEL).sum() == 200
+    counts = collections.Counter(values[values != FREE_LABEL].tolist())
+    present = np.unique(labels[labels != FREE_LABEL])
+    assert set(counts) == set(present.tolist())
+    assert max(counts.values()) < 4 * 200 / len(present)  # no class dominates the way the road would
+    free = positions[values == FREE_LABEL]
+    low = (free[:, 2] <= 8).mean()
+    assert low > 0.4  # "free" is not just sky: many free positions sit next to things
+
+
+def test_caption_names_nearby_agents_with_their_state(truths):
+    truth = truths[1]
+    caption = describe(truth)
+    text = format_caption(caption)
+    assert text.startswith("The ego car is ")
+    assert caption.objects and all(item.distance <= 30 for item in caption.objects)
+    assert sum(caption.counts.values()) == len(truth.boxes)
+    assert ("moving at" in text or "walking at" in text) and ("parked" in text or "standing" in text)
+    assert parse_caption("not a caption") is None
+
+
+def test_ground_truth_round_trips_through_npz_without_pickle(tmp_path, truths):
+    truth = truths[0]
+    path = tmp_path / "truth.npz"
+    save_ground_truth(path, truth)
+    with np.load(path, allow_pickle=False) as data:
+        assert all(data[key].dtype != object for key in data.files)
+    again = load_ground_truth(path)
+    for key in ("labels", "flow", "trajectory", "boxes", "box_labels", "lidar_origins", "ego_velocity"):
+        np.testing.assert_array_equal(getattr(again, key), getattr(truth, key))
+    assert (again.name, again.seed, again.command, again.action, again.layout) == (
+        truth.name, truth.seed, truth.command, truth.action, truth.layout)
+    assert again.labels.dtype == np.uint8 and again.flow.dtype == np.float32
+
+
+def test_write_and_load_world(tmp_path):
+    out = write_world(tmp_path / "world", n=2, seed=7, png=True, progress=False)
+    world = load_world(out)
+    assert world.names == ["scene_00000", "scene_00001"]
+    scene, truth = generate_scene(scene_seed(7, 1), name="scene_00001")
+    assert (out / "scene_00001.msgpack").read_bytes() == wire.encode_scene(scene)
+    np.testing.assert_array_equal(world.truths[1].labels, truth.labels)
+    assert world.manifest["scene_ids"][1] == wire.scene_id(wire.encode_scene(scene))
+    assert {record["scene"] for record in world.qa} == set(world.names)
+    for record in world.qa:
+        check_answer(record, world.truths[world.names.index(record["scene"])])
+    lines = (out / "qa.jsonl").read_text().splitlines()
+    assert len(lines) == len(world.qa) and json.loads(lines[0])["task"] == "status"
+    for name in world.names:
+        assert Image.open(out / f"{name}_bev.png").size == (600, 600)
+        assert Image.open(out / f"{name}_cameras.png").size == (3 * 352, 2 * 192)
+
+
+def test_cli_arguments_and_command(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    add_world_arguments(parser)
+    args = parser.parse_args(["--n", "1", "--seed", "3", "--out", str(tmp_path / "a"), "--quiet", "--width", "160",
+                              "--height", "96"])
+    assert run_world(args) == 0
+    assert Image.open(io.BytesIO(load_world(tmp_path / "a").scenes[0].cameras[0].image)).size == (160, 96)
+    assert world_command(["--n", "1", "--out", str(tmp_path / "b"), "--width", "5", "--quiet"]) == 2
+    assert "camera width" in capsys.readouterr().err
+
+
+def test_pictures(truths):
+    scene, truth = generate_scene(2)
+    bev = bev_image(truth, scale=2)
+    assert bev.shape == (400, 400, 3) and bev.dtype == np.uint8
+    # The ego sits at the centre of the picture, on the road.
+    road = CLASS_COLORS[wire.CLASSES.index("driveable_surface")]
+    assert (np.abs(bev[190:210, 180:220].astype(int) - road).sum(axis=-1) < 80).mean() > 0.3
+    sheet = contact_sheet(scene)
+    assert sheet.shape == (384, 1056, 3)
+    assert CLASS_COLORS.shape == (17, 3) and CLASS_COLORS.dtype == np.uint8
