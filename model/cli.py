@@ -47,13 +47,13 @@ def run_demo(args: argparse.Namespace) -> None:
     start = time.perf_counter()
     prediction = model.predict([scene], [args.question])[0]
     elapsed = time.perf_counter() - start
-    status = "trained" if model.config.trained else "untrained (seeded init; see docs/training.md)"
+    status = "trained" if model.config.trained else "untrained (seeded init: answers are well-formed, not meaningful)"
     print(f"model: DrivePI {model.config.preset}, {status}")
     print(f"scene: world seed {args.seed}, {len(scene.lidar_points)} LiDAR points, {len(scene.cameras)} cameras")
     print(f"question: {args.question}")
     print(f"answer: {prediction.answer}")
     print(f"occupancy: {occupancy_summary(prediction.occupancy)}")
-    print(f"  ground truth: {occupancy_summary(truth.occupancy)}")
+    print(f"  ground truth: {occupancy_summary(truth.labels)}")
     print("trajectory (x, y) m: " + " ".join(f"({x:.2f}, {y:.2f})" for x, y in prediction.trajectory))
     print("  ground truth:       " + " ".join(f"({x:.2f}, {y:.2f})" for x, y in truth.trajectory))
     print(f"time: {elapsed:.2f} s for encode + heads + answer on {model.device}")
