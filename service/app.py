@@ -81,8 +81,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     settings = settings or Settings()
     runtime = runtime or Runtime(settings)
 
-    @asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def start() -> None:
         try:
             await asyncio.to_thread(runtime.load)
             runtime.phase = WARMING
@@ -91,10 +90,15 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
             runtime.phase = READY
             log.info("ready: DrivePI %s on %s", runtime.model.config.preset, runtime.model.device)
         except Exception:
-            runtime.phase = FAILED
+            runtime.phase = FAILED  # /livez turns 503, so an orchestrator restarts the process
             log.exception("model failed to load")
-            raise
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        # Load in the background so /livez and /readyz answer (503 "loading") while the model loads.
+        startup = asyncio.create_task(start())
         yield
+        startup.cancel()
         await runtime.drain()
         if runtime.engine is not None:
             runtime.engine.stop()

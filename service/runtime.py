@@ -40,6 +40,7 @@ class Runtime:
     engine: Engine | None = None
     phase: str = LOADING
     inflight: int = 0
+    registering: dict[str, asyncio.Future] = field(default_factory=dict)  # scene id → its decode, while running
     started: float = field(default_factory=time.time)
 
     @property

@@ -108,11 +108,8 @@ def scenes() -> list[Scene]:
 @pytest.fixture(scope="session")
 def model():
     """The embedded default model (tiny preset), fp32 on the CPU. Tests must not modify it."""
-    import torch
-
     from drivepi.model import load_default
 
-    torch.set_num_threads(max(1, min(4, torch.get_num_threads())))
     return load_default()
 
 

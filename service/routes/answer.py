@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from drivepi.model.generation import SamplingParams
 
 from ..deps import DeadlineDep, EngineDep, RuntimeDep
-from ..engine import TokenStream
+from ..engine import Cancelled, TokenStream
 from ..errors import ApiError, from_exception
 from ..openapi import SSE_RESPONSE
 
@@ -58,11 +58,18 @@ async def answer(sid: str, body: AnswerRequest, request: Request, runtime: Runti
     stream = await start_answer(engine, runtime, sid, body, deadline)
     if body.stream:
         return EventSourceResponse(tgi_events(stream, deadline), headers={"Cache-Control": "no-cache"})
+    collecting = asyncio.ensure_future(stream.collect())
+    gone = asyncio.ensure_future(client_gone(request))
     try:
         async with asyncio.timeout_at(asyncio.get_running_loop().time() + (deadline - time.monotonic())):
-            result = await stream.collect()
+            await asyncio.wait((collecting, gone), return_when=asyncio.FIRST_COMPLETED)
+        if not collecting.done():
+            raise Cancelled("the client went away")
+        result = collecting.result()
     finally:
-        stream.cancel()  # no-op once finished; frees the slot if the client went away
+        gone.cancel()
+        collecting.cancel()
+        stream.cancel()  # no-op once finished; frees the decode slot if the client went away or time ran out
     sequence = stream.sequence
     request.state.inference_s = time.perf_counter() - started
     if sequence is not None and sequence.started is not None:
@@ -73,6 +80,12 @@ async def answer(sid: str, body: AnswerRequest, request: Request, runtime: Runti
         "usage": usage(result),
         "timings": {"total_ms": round((time.perf_counter() - started) * 1000, 2)},
     }
+
+
+async def client_gone(request: Request) -> None:
+    """Returns once the client closes the connection (the body has been read, so only a disconnect is left)."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
 
 
 async def tgi_events(stream: TokenStream, deadline: float) -> AsyncIterator[bytes]:

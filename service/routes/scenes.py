@@ -51,15 +51,35 @@ def scene_status(engine, sid: str) -> dict:
 
 
 async def register_scene(body: bytes, runtime, engine) -> tuple[str, bool]:
-    """Decode, validate and preprocess a scene off the event loop; returns (id, newly added)."""
+    """Decode, validate and preprocess a scene off the event loop; returns (id, newly added).
+
+    Clients uploading the same body at once share one decode (one gets 201, the others 200).
+    """
     sid = scene_id(body)
     if sid in engine.cache:
         return sid, False
+    pending = runtime.registering.get(sid)
+    if pending is not None:
+        await asyncio.shield(pending)
+        return sid, False
+    task = runtime.registering[sid] = asyncio.ensure_future(_add_scene(sid, body, runtime, engine))
+
+    def forget(done: asyncio.Future) -> None:
+        runtime.registering.pop(sid, None)
+        if not done.cancelled():
+            done.exception()  # retrieved, so a failure whose uploader left is not logged as "never retrieved"
+
+    task.add_done_callback(forget)
+    # Shielded: the uploader going away must not cancel a decode that others are waiting for.
+    return sid, await asyncio.shield(task)
+
+
+async def _add_scene(sid: str, body: bytes, runtime, engine) -> bool:
     started = time.perf_counter()
     scene = await asyncio.to_thread(decode_scene, body, runtime.settings.scene_limits())
     created = await asyncio.to_thread(engine.add_scene, sid, scene)
     runtime.metrics.preprocess.observe(time.perf_counter() - started)
-    return sid, created
+    return created
 
 
 @router.post("", status_code=201, openapi_extra=MSGPACK_BODY,

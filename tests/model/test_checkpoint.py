@@ -12,7 +12,6 @@ from transformers import PreTrainedTokenizerFast, Qwen2Config, Qwen2ForCausalLM
 
 from drivepi.model import DrivePI, DrivePIConfig, load_default, load_model
 from drivepi.model.checkpoint import DEFAULT_DIR
-from drivepi.model.preprocess import preprocess
 from drivepi.model.tokenizer import load_tokenizer
 
 QUESTION = "What is the safe action of the ego car?"

@@ -7,9 +7,12 @@ import pytest
 import torch
 
 from drivepi.clients.wire import FREE_LABEL, GRID_SHAPE, Camera, Scene, WireError
-from drivepi.model import DrivePIConfig, Prediction, PrefixState, SamplingParams, build_model
+from drivepi.model import DrivePIConfig, Prediction
+from drivepi.model.checkpoint import build_model
+from drivepi.model.drivepi import PrefixState
+from drivepi.model.generation import SamplingParams
 from drivepi.model.losses import flow_loss, lm_loss, occupancy_loss
-from drivepi.model.preprocess import preprocess
+from drivepi.model.preprocess import SceneBatch, preprocess
 
 QUESTION = "What is the safe action of the ego car?"
 TOL = 1e-4
@@ -180,6 +183,16 @@ def test_camera_only_and_lidar_only(model, scene_factory):
         assert max_diff(together.vision_hidden[i : i + 1], alone.vision_hidden) <= TOL
     # Each modality changes what the model sees.
     assert max_diff(together.vision_hidden[0], together.vision_hidden[1]) > 1e-3
+
+
+def test_collated_batches_equal_one_preprocess(model, scenes, scene_factory):
+    """The engine preprocesses scenes apart and collates them; that must equal preprocessing them together."""
+    mixed = [scenes[0], scene_factory(13, cameras=0), scene_factory(14, lidar=False, cameras=2)]
+    collated = SceneBatch.collate([preprocess([scene], model.config) for scene in mixed])
+    together = preprocess(mixed, model.config)
+    for name in ("points", "point_batch", "images", "intrinsics", "cam_to_ego", "camera_mask", "ego", "command"):
+        assert torch.equal(getattr(collated, name), getattr(together, name)), name
+    assert max_diff(model.encode(collated).vision_hidden, model.encode(together).vision_hidden) <= TOL
 
 
 def test_bad_image_bytes_name_the_camera(model, scene_factory):
