@@ -77,7 +77,7 @@ class Engine:
         self.batch = DecodeBatch()
         self.healthy = True
         self.fatal_error: BaseException | None = None
-        self._inflight: dict[tuple[str, str], asyncio.Future | object] = {}
+        self._inflight: dict[tuple[str, str], WorkItem] = {}  # shared prefill / dense heads work by key
         self._lock = threading.Lock()  # guards the scheduler's queues and _inflight
         self._wake = threading.Condition(self._lock)
         self._stopping = False
@@ -167,6 +167,8 @@ class Engine:
     async def trajectory(self, scene_id: str, num_samples: int = 1, seed: int | None = None,
                          deadline: float | None = None) -> np.ndarray:
         """Trajectory samples [S, 6, 2], cumulative ego-frame metres."""
+        if num_samples < 1:
+            raise ValueError("samples: must be at least 1")
         prefix = await self.prefix(scene_id, deadline)
         item = HeadsItem(scene_id=scene_id, prefix=prefix, num_samples=num_samples, seed=seed, deadline=deadline)
         self._submit(item)
@@ -208,13 +210,16 @@ class Engine:
     async def _shared(self, key: tuple[str, str], item: WorkItem):
         """Submit ``item`` unless identical work is already in flight; everyone awaits one future."""
         with self._lock:
-            future = self._inflight.get(key)
-            if future is None:
+            shared = self._inflight.get(key)
+            if shared is None:
                 self._submit_locked(item)
-                future = self._inflight[key] = item.future
+                shared = self._inflight[key] = item
                 item.future.add_done_callback(lambda _f: self._forget(key))
+            elif shared.deadline is not None:
+                # Shared work keeps its most patient caller's deadline: a short one must not fail the others.
+                shared.deadline = None if item.deadline is None else max(shared.deadline, item.deadline)
         # Shielded: one caller going away must not cancel work that others (and the cache) want.
-        return await asyncio.shield(asyncio.wrap_future(future))
+        return await asyncio.shield(asyncio.wrap_future(shared.future))
 
     def _submit_locked(self, item: WorkItem) -> None:
         if not self.is_alive:

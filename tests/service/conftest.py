@@ -16,6 +16,7 @@ import pytest
 from drivepi.clients.wire import Ego, Scene
 from drivepi.service.engine import Engine, EngineConfig, EngineObserver
 
+
 def lidar_scene(seed: int, num_points: int = 6_000) -> Scene:
     """A LiDAR-only scene: points [P, 5] (x, y, z, intensity, time lag in 0…0.45 s) and an ego status."""
     rng = np.random.default_rng(seed)

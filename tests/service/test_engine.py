@@ -13,12 +13,14 @@ import dataclasses
 import random
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from drivepi.clients.wire import Scene
 from drivepi.model.generation import SamplingParams
+from drivepi.model.preprocess import preprocess
 from drivepi.service.engine import (
     BatchFailed,
     Cancelled,
@@ -61,6 +63,14 @@ async def settle(engine, timeout: float = 10.0):
             return stats
         await asyncio.sleep(0.01)
     raise AssertionError(f"the engine did not settle: {engine.stats()}")
+
+
+async def eventually(condition, timeout: float = 10.0) -> None:
+    """Wait for ``condition()``: the worker reports some events just after resolving a request."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "condition never held"
+        await asyncio.sleep(0.005)
 
 
 async def wait_running(engine, count: int, timeout: float = 10.0) -> None:
@@ -167,17 +177,18 @@ def test_cancel_and_leaving_the_stream_free_their_slots(make_engine, engine_scen
         await settle(engine)
         # Both slots are free again.
         results = await asyncio.gather(*(engine.answer("scene-0", q, SamplingParams(max_new_tokens=3)) for q in QUESTIONS[:2]))
-        return results
+        return results, await settle(engine)
 
-    results = run(main())
+    results, stats = run(main())
     assert all(result.finish_reason in ("length", "eos_token") for result in results)
-    assert observer.cancels.count("decode") == 4 and observer.cancels.count("decode") + 0 == len(observer.cancels) - 1
-    assert engine.stats().running == 0
+    assert observer.cancels == ["decode"] * 5  # cancel(), break, the queued one, the two running ones
+    assert stats.running == 0
 
 
 def test_deadlines_free_their_slots(make_engine, engine_scenes, observer_class):
     observer = observer_class()
-    engine = make_engine(EngineConfig(max_running=2), observer)
+    # Prefills wait 300 ms for company, so a short deadline passes while one is still queued.
+    engine = make_engine(EngineConfig(max_running=2, max_batch_wait_ms=300), observer)
     add_scenes(engine, engine_scenes)
 
     async def main():
@@ -194,21 +205,27 @@ def test_deadlines_free_their_slots(make_engine, engine_scenes, observer_class):
             await engine.answer("scene-0", QUESTIONS[1], deadline=time.monotonic() - 1)
         with pytest.raises(DeadlineExceeded, match="queued"):
             await engine.prefix("scene-1", deadline=time.monotonic() - 1)
+        # A shared prefill keeps its most patient caller's deadline: the hasty one does not fail the other.
+        hasty, patient = await asyncio.gather(engine.prefix("scene-2", deadline=time.monotonic() + 0.1),
+                                              engine.prefix("scene-2"))
+        assert hasty is patient
         await settle(engine)
-        return await engine.answer("scene-1", QUESTIONS[1], SamplingParams(max_new_tokens=3))
+        result = await engine.answer("scene-1", QUESTIONS[1], SamplingParams(max_new_tokens=3))
+        return result, await settle(engine)
 
-    assert run(main()).finish_reason in ("length", "eos_token")
+    result, stats = run(main())
+    assert result.finish_reason in ("length", "eos_token")
     assert observer.rejections.count("deadline_exceeded") == 3
-    assert engine.stats().running == 0
+    assert stats.running == 0
 
 
-def test_stress_with_random_cancels_leaves_the_engine_clean(make_engine, model, scene_builder, observer_class):
+def test_stress_with_random_cancels_leaves_the_engine_clean(
+        make_engine, model, scene_builder, reference_prefixes, observer_class):
     scenes = {f"stress-{seed}": scene_builder(10 + seed) for seed in range(6)}
-    probe = SceneEntry(scenes["stress-0"])
     grid = model.config.occupancy_grid
     dense_bytes = int(np.prod(grid)) * (1 + 2 * 2)  # uint8 labels + float16 flow (x, y)
-    prefix_bytes = 1_400_000  # a tiny-preset prefix is ~1.34 MB
-    entry_bytes = probe.scene_bytes + prefix_bytes
+    scene_bytes = SceneEntry(preprocess([scenes["stress-0"]], model.config)).scene_bytes
+    entry_bytes = scene_bytes + reference_prefixes["scene-0"].nbytes
     # Room for one scene with its dense heads and two more with prefixes: six scenes must evict.
     config = EngineConfig(max_running=8, max_batch_wait_ms=10, cache_bytes=entry_bytes * 3 + dense_bytes)
     observer = observer_class()
@@ -306,8 +323,9 @@ def test_overload_is_refused_at_once_before_any_work(make_engine, engine_scenes,
         return refused.value, prefill_refusal, decode_refusal, results
 
     refused, prefill_refusal, decode_refusal, results = run(main())
-    # Refused while the worker was still held up: nothing was computed for the refused requests.
-    assert prefill_refusal < 0.05 and decode_refusal < 0.05
+    # Refused while the worker was still held up, so nothing was computed for them; and at once (the bound
+    # is loose for a shared, loaded CPU: the refusal itself is microseconds, a prefill hundreds of ms).
+    assert prefill_refusal < 0.1 and decode_refusal < 0.1
     assert refused.retry_after > 0
     assert prefilled == ["scene-0", "scene-1", "scene-2"]
     assert observer.rejections == ["overloaded", "overloaded"]
@@ -492,6 +510,7 @@ def test_observer_receives_queue_times_batches_latencies_and_tokens(make_engine,
         ))
         await engine.occupancy("scene-0")
         await engine.trajectory("scene-0", num_samples=2, seed=0)
+        await eventually(lambda: len(observer.batches["heads"]) == 2)
         return answers
 
     answers = run(main())
@@ -575,16 +594,16 @@ def test_scheduler_admission_batching_and_dropping():
 
 
 def test_scene_cache_is_an_lru_bounded_in_bytes():
-    def entry(num_points: int) -> SceneEntry:
-        return SceneEntry(Scene(lidar_points=np.zeros((num_points, 5), np.float32)))  # 20 bytes a point
+    def entry(num_bytes: int) -> SceneEntry:
+        return SceneEntry(SimpleNamespace(nbytes=num_bytes))  # the cache reads only the batch's size
 
     events: list[str] = []
     cache = SceneCache(max_bytes=250, on_event=events.append)
-    cache.put("a", entry(5))
-    cache.put("b", entry(5))
+    cache.put("a", entry(100))
+    cache.put("b", entry(100))
     assert cache.nbytes == 200
     assert cache.get("a") is not None  # "a" is now the most recent
-    cache.put("c", entry(5))
+    cache.put("c", entry(100))
     assert "b" not in cache and "a" in cache and "c" in cache
     assert cache.get("b") is None
     assert (cache.hits, cache.misses, cache.evictions) == (1, 1, 1)
@@ -592,7 +611,7 @@ def test_scene_cache_is_an_lru_bounded_in_bytes():
     cache.get("a").occupancy = np.zeros(60, np.uint8)  # an entry grows: refresh() recounts and evicts
     cache.refresh()
     assert cache.nbytes == 160 and len(cache) == 1
-    cache.put("big", entry(50))  # alone over the bound: kept, since its request needs it
+    cache.put("big", entry(1000))  # alone over the bound: kept, since its request needs it
     assert len(cache) == 1 and "big" in cache and cache.nbytes == 1000
     assert cache.delete("big") and cache.nbytes == 0 and not cache.delete("big")
 
