@@ -197,15 +197,8 @@ class Engine:
     # -------------------------------------------------------------------------------- submission
 
     def _submit(self, item: WorkItem) -> None:
-        if not self.is_alive:
-            raise EngineError("the engine worker is not running")
         with self._wake:
-            try:
-                self.scheduler.admit(item)
-            except EngineError as exc:
-                self.observer.on_rejection(exc.kind)
-                raise
-            self._wake.notify()
+            self._submit_locked(item)
 
     async def _shared(self, key: tuple[str, str], item: WorkItem):
         """Submit ``item`` unless identical work is already in flight; everyone awaits one future."""
@@ -222,6 +215,7 @@ class Engine:
         return await asyncio.shield(asyncio.wrap_future(shared.future))
 
     def _submit_locked(self, item: WorkItem) -> None:
+        """Admit ``item`` (the caller holds the lock) or raise at once, before any expensive work."""
         if not self.is_alive:
             raise EngineError("the engine worker is not running")
         try:
