@@ -127,16 +127,23 @@ class Client(_Base):
     def close(self) -> None:
         self._http.close()
 
+    def _recover(self, response: httpx.Response, sid: str | None, attempt: int) -> bool:
+        """Re-upload a lost scene or wait out a 429/503; True when the request is worth sending again."""
+        if attempt >= self.max_retries:
+            return False
+        if response.status_code == 404 and sid in self._scenes:
+            self._upload(self._scenes[sid])
+            return True
+        if response.status_code in RETRY_STATUSES:
+            time.sleep(_retry_delay(response, attempt, self.backoff))
+            return True
+        return False
+
     def _request(self, method: str, path: str, sid: str | None = None, **kwargs: Any) -> httpx.Response:
         for attempt in range(self.max_retries + 1):
             response = self._http.request(method, path, **kwargs)
-            if response.status_code == 404 and sid in self._scenes:
-                self._upload(self._scenes[sid])
-                continue
-            if response.status_code in RETRY_STATUSES and attempt < self.max_retries:
-                time.sleep(_retry_delay(response, attempt, self.backoff))
-                continue
-            break
+            if not self._recover(response, sid, attempt):
+                break
         _raise_for(response)
         return response
 
@@ -159,11 +166,7 @@ class Client(_Base):
         body = _answer_body(question, True, params)
         for attempt in range(self.max_retries + 1):
             with self._http.stream("POST", f"/v1/scenes/{sid}/answer", json=body) as response:
-                if response.status_code == 404 and sid in self._scenes:
-                    self._upload(self._scenes[sid])
-                    continue
-                if response.status_code in RETRY_STATUSES and attempt < self.max_retries:
-                    time.sleep(_retry_delay(response, attempt, self.backoff))
+                if self._recover(response, sid, attempt):
                     continue
                 if not response.is_success:
                     response.read()
@@ -216,16 +219,23 @@ class AsyncClient(_Base):
     async def close(self) -> None:
         await self._http.aclose()
 
+    async def _recover(self, response: httpx.Response, sid: str | None, attempt: int) -> bool:
+        """Re-upload a lost scene or wait out a 429/503; True when the request is worth sending again."""
+        if attempt >= self.max_retries:
+            return False
+        if response.status_code == 404 and sid in self._scenes:
+            await self._upload(self._scenes[sid])
+            return True
+        if response.status_code in RETRY_STATUSES:
+            await asyncio.sleep(_retry_delay(response, attempt, self.backoff))
+            return True
+        return False
+
     async def _request(self, method: str, path: str, sid: str | None = None, **kwargs: Any) -> httpx.Response:
         for attempt in range(self.max_retries + 1):
             response = await self._http.request(method, path, **kwargs)
-            if response.status_code == 404 and sid in self._scenes:
-                await self._upload(self._scenes[sid])
-                continue
-            if response.status_code in RETRY_STATUSES and attempt < self.max_retries:
-                await asyncio.sleep(_retry_delay(response, attempt, self.backoff))
-                continue
-            break
+            if not await self._recover(response, sid, attempt):
+                break
         _raise_for(response)
         return response
 
@@ -245,11 +255,7 @@ class AsyncClient(_Base):
         body = _answer_body(question, True, params)
         for attempt in range(self.max_retries + 1):
             async with self._http.stream("POST", f"/v1/scenes/{sid}/answer", json=body) as response:
-                if response.status_code == 404 and sid in self._scenes:
-                    await self._upload(self._scenes[sid])
-                    continue
-                if response.status_code in RETRY_STATUSES and attempt < self.max_retries:
-                    await asyncio.sleep(_retry_delay(response, attempt, self.backoff))
+                if await self._recover(response, sid, attempt):
                     continue
                 if not response.is_success:
                     await response.aread()
