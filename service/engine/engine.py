@@ -260,8 +260,10 @@ class Engine:
             joiners = self.scheduler.next_joiners(len(self.batch), now)
             dropped = self.scheduler.drain_dropped()
         for item, error in dropped:
-            self.observer.on_rejection(getattr(error, "kind", "dropped")) if isinstance(error, DeadlineExceeded) \
-                else self.observer.on_cancel(self.scheduler.kind_of(item))
+            if isinstance(error, DeadlineExceeded):
+                self.observer.on_rejection(error.kind)
+            else:
+                self.observer.on_cancel(self.scheduler.kind_of(item))
             item.fail(error)
         if prefills:
             self._run_prefill(prefills)
