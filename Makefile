@@ -4,7 +4,7 @@ PYTHON ?= python3
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha256sum | cut -c1-12)
 
-.PHONY: serve test test-slow lint bench clean
+.PHONY: serve test test-slow test-reliability lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,10 @@ test: lint
 
 test-slow: $(STAMP)
 	$(BIN)/pytest -q -m slow
+
+# Everything in tests/reliability but the 10-minute soak (that one: pytest -m slow tests/reliability).
+test-reliability: $(STAMP)
+	$(BIN)/pytest -q tests/reliability -m 'not slow'
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info

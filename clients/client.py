@@ -30,6 +30,9 @@ from .wire import Occupancy, Scene, Trajectory, decode_occupancy, encode_scene, 
 
 MSGPACK = "application/msgpack"
 RETRY_STATUSES = (429, 503)
+# Sent with every scene body, so a proxy hashing on the scene id (deploy/nginx/scene-affinity.conf)
+# routes an upload, or a re-upload after a 404, to the replica that will be asked about the scene.
+SCENE_ID_HEADER = "X-DrivePI-Scene-Id"
 
 
 class DrivePIError(Exception):
@@ -74,6 +77,10 @@ def _retry_delay(response: httpx.Response, attempt: int, backoff: float) -> floa
 
 def _answer_body(question: str, stream: bool, params: dict[str, Any]) -> dict[str, Any]:
     return {"question": question, "stream": stream, **{k: v for k, v in params.items() if v is not None}}
+
+
+def _scene_headers(sid: str) -> dict[str, str]:
+    return {"content-type": MSGPACK, SCENE_ID_HEADER: sid}
 
 
 def _sse_data(line: str) -> dict[str, Any] | None:
@@ -148,7 +155,7 @@ class Client(_Base):
         return response
 
     def _upload(self, body: bytes) -> dict[str, Any]:
-        return self._request("POST", "/v1/scenes", content=body, headers={"content-type": MSGPACK}).json()
+        return self._request("POST", "/v1/scenes", content=body, headers=_scene_headers(scene_id(body))).json()
 
     def upload_scene(self, scene: Scene | bytes) -> str:
         """Upload a scene (a Scene or encoded bytes); returns its id."""
@@ -188,10 +195,10 @@ class Client(_Base):
 
     def infer(self, scene: Scene | bytes, question: str | None = None, **params: Any) -> InferResult:
         """Every head (and an answer) for a scene in one round trip."""
-        _, body = self._scene_body(scene)
+        sid, body = self._scene_body(scene)
         request = {"scene": body, **({"question": question} if question else {}), **params}
         response = self._request("POST", "/v1/infer", content=msgpack.packb(request, use_bin_type=True),
-                                 headers={"content-type": MSGPACK})
+                                 headers=_scene_headers(sid))
         return _infer_result(response.content)
 
     def models(self) -> dict[str, Any]:
@@ -240,7 +247,7 @@ class AsyncClient(_Base):
         return response
 
     async def _upload(self, body: bytes) -> dict[str, Any]:
-        return (await self._request("POST", "/v1/scenes", content=body, headers={"content-type": MSGPACK})).json()
+        return (await self._request("POST", "/v1/scenes", content=body, headers=_scene_headers(scene_id(body)))).json()
 
     async def upload_scene(self, scene: Scene | bytes) -> str:
         _, body = self._scene_body(scene)
@@ -276,10 +283,10 @@ class AsyncClient(_Base):
         return Trajectory.from_json(response.json())
 
     async def infer(self, scene: Scene | bytes, question: str | None = None, **params: Any) -> InferResult:
-        _, body = self._scene_body(scene)
+        sid, body = self._scene_body(scene)
         request = {"scene": body, **({"question": question} if question else {}), **params}
         response = await self._request("POST", "/v1/infer", content=msgpack.packb(request, use_bin_type=True),
-                                       headers={"content-type": MSGPACK})
+                                       headers=_scene_headers(sid))
         return _infer_result(response.content)
 
     async def models(self) -> dict[str, Any]:

@@ -189,9 +189,12 @@ def _float_array(value: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
         raise WireError(name, f"must be numbers of shape {list(shape)}") from exc
     if array.ndim != len(shape) or any(want not in (-1, got) for want, got in zip(shape, array.shape)):
         raise WireError(name, f"must have shape {list(shape)}, got {list(array.shape)}")
+    with np.errstate(over="ignore"):
+        array = array.astype(np.float32)
+    # Checked after the cast: a finite float64 such as 1e300 becomes inf in float32.
     if not np.isfinite(array).all():
-        raise WireError(name, "must be finite (no NaN or inf)")
-    return array.astype(np.float32)
+        raise WireError(name, "must be finite float32 numbers (no NaN, inf or magnitude above 3.4e38)")
+    return array
 
 
 # ---------------------------------------------------------------------------------------------- images
@@ -268,7 +271,9 @@ def unpack(body: bytes, max_bytes: int) -> Any:
             strict_map_key=True,
             max_bin_len=max_bytes,
             max_str_len=1 << 20,
-            max_array_len=1 << 16,
+            # The longest list in any wire format is a trajectory's 64 samples; msgpack allocates a
+            # declared array's slots before reading them, so a large bound lets 5 nested bytes cost 512 kB.
+            max_array_len=1024,
             max_map_len=1 << 10,
             max_ext_len=0,
         )
@@ -422,16 +427,26 @@ def decode_occupancy(body: bytes) -> Occupancy:
     obj = unpack(body, max_bytes=len(body))
     if not isinstance(obj, dict) or obj.get("format") != OCCUPANCY_FORMAT:
         raise WireError("format", f"must be {OCCUPANCY_FORMAT!r}")
-    grid = obj.get("grid") or {}
-    if list(grid.get("shape", [])) != list(GRID_SHAPE):
+    grid = obj.get("grid")
+    if not isinstance(grid, dict):
+        raise WireError("grid", "must be a map with shape, voxel_size, range_min and frame")
+    if grid.get("shape") != list(GRID_SHAPE):
         raise WireError("grid.shape", f"must be {list(GRID_SHAPE)}")
+    scene = obj.get("scene_id")
+    if scene is not None and not isinstance(scene, str):
+        raise WireError("scene_id", "must be a string")
     size = math.prod(GRID_SHAPE)
     encoding = obj.get("encoding")
     flow: np.ndarray | None = None
     if encoding == "dense":
-        labels = decode_tensor(obj.get("labels"), "labels", ("uint8",), max_elements=size).reshape(GRID_SHAPE)
+        labels = decode_tensor(obj.get("labels"), "labels", ("uint8",), max_elements=size)
+        if labels.size != size:
+            raise WireError("labels", f"dense labels must hold {size} voxels {list(GRID_SHAPE)}, got {labels.size}")
+        labels = labels.reshape(GRID_SHAPE)
         if "flow" in obj:
             flow = decode_tensor(obj["flow"], "flow", ("float16", "float32"), max_elements=size * 2)
+            if flow.size != size * 2:
+                raise WireError("flow", f"dense flow must hold {size * 2} values {[*GRID_SHAPE, 2]}, got {flow.size}")
             flow = flow.reshape(*GRID_SHAPE, 2).astype(np.float32)
     elif encoding == "sparse":
         indices = decode_tensor(obj.get("indices"), "indices", ("uint16", "int32"), max_elements=size * 3)
@@ -454,4 +469,4 @@ def decode_occupancy(body: bytes) -> Occupancy:
         raise WireError("encoding", f"must be 'dense' or 'sparse', got {encoding!r}")
     if labels.max(initial=0) > FREE_LABEL:
         raise WireError("labels", f"must lie in 0…{FREE_LABEL}")
-    return Occupancy(labels=labels, flow=flow, scene_id=obj.get("scene_id"))
+    return Occupancy(labels=labels, flow=flow, scene_id=scene)

@@ -1,8 +1,10 @@
-"""The model-side ``drivepi`` subcommands: demo, world, init."""
+"""The model-side ``drivepi`` subcommands: demo, world, init, train, eval."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 import time
 
 import numpy as np
@@ -22,6 +24,27 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     init.add_argument("--out", required=True, help="output DrivePI checkpoint directory")
     init.add_argument("--seed", type=int, default=0, help="seed of the fresh vision parts and heads")
     init.set_defaults(func=run_init)
+
+    train = subparsers.add_parser("train", help="train DrivePI on the synthetic world (resumes from OUT's checkpoint)")
+    train.add_argument("--out", default="runs/drivepi-tiny", help="run directory: checkpoint/, losses.jsonl, loss.png")
+    train.add_argument("--init", default=None, help="checkpoint to start from (default: a fresh tiny model)")
+    train.add_argument("--seed", type=int, default=0, help="seed of the weights and of the training scenes")
+    train.add_argument("--steps", default="encoder=300,align=30,finetune=470",
+                       help="steps per stage, e.g. encoder=300,align=30,finetune=470 (0 or absent skips a stage)")
+    train.add_argument("--batch-size", type=int, default=2, help="scenes per step")
+    train.add_argument("--questions", type=int, default=12, help="QA pairs per scene and step")
+    train.add_argument("--checkpoint-every", type=int, default=25, help="steps between checkpoints")
+    train.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    train.set_defaults(func=run_train)
+
+    evaluate = subparsers.add_parser("eval", help="the paper's tables on held-out world scenes")
+    evaluate.add_argument("--model", default=None, help="checkpoint directory (default: the embedded model)")
+    evaluate.add_argument("--scenes", type=int, default=50, help="number of held-out scenes")
+    evaluate.add_argument("--seed", type=int, default=1000, help="world seed of the held-out scenes (training uses 0)")
+    evaluate.add_argument("--no-text", action="store_true", help="skip the QA answers (dense heads and planning only)")
+    evaluate.add_argument("--json", default=None, metavar="PATH", help="also write the full report as JSON ('-': stdout)")
+    evaluate.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    evaluate.set_defaults(func=run_eval)
 
     from .world.files import add_world_arguments, run_world
 
@@ -65,3 +88,48 @@ def run_init(args: argparse.Namespace) -> None:
     model = init_from_qwen(args.llm, args.out, seed=args.seed)
     llm_params = sum(p.numel() for p in model.llm.parameters())
     print(f"wrote {args.out}: Qwen2 backbone {llm_params / 1e6:.1f}M parameters, {len(model.tokenizer)} tokens")
+
+
+def parse_steps(text: str) -> dict[str, int]:
+    """``encoder=300,align=30`` → {"encoder": 300, "align": 30}; a clear error for anything else."""
+    steps = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        name, _, count = item.partition("=")
+        if not count.isdigit():
+            raise SystemExit(f"--steps: {item!r} is not STAGE=COUNT")
+        steps[name] = int(count)
+    return steps
+
+
+def run_train(args: argparse.Namespace) -> None:
+    from .train import TrainConfig, Trainer
+
+    try:
+        config = TrainConfig(out_dir=args.out, init=args.init, seed=args.seed, steps=parse_steps(args.steps),
+                             batch_size=args.batch_size, questions_per_scene=args.questions,
+                             checkpoint_every=args.checkpoint_every, threads=args.threads)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
+    trainer = Trainer(config)
+    if trainer.state["step"]:
+        print(f"resuming {args.out} at step {trainer.state['step']} of {config.total_steps}", file=sys.stderr)
+    trainer.train()
+    print(f"wrote {trainer.checkpoint_dir} and {trainer.out_dir / 'loss.png'}")
+
+
+def run_eval(args: argparse.Namespace) -> None:
+    import torch
+
+    from .checkpoint import load_default, load_model
+    from .evaluate import EvalConfig, evaluate, format_tables
+
+    torch.set_num_threads(args.threads)
+    model = load_model(args.model) if args.model else load_default()
+    report = evaluate(model, EvalConfig(num_scenes=args.scenes, seed=args.seed, text=not args.no_text), progress=True)
+    if args.json == "-":
+        print(json.dumps(report, indent=2))
+        return
+    print(format_tables(report))
+    if args.json:
+        with open(args.json, "w") as out:
+            json.dump(report, out, indent=2)

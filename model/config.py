@@ -87,6 +87,9 @@ class DrivePIConfig(PreTrainedConfig):
     occupancy_grid: list[int] | None = None
     num_classes: int = 17
     use_hidden_weighting: bool = False
+    # One more scene token after the BEV patches: an embedding of the ego status and the driving command,
+    # so text answers (the safe action, the trajectory) can read what only the planner head saw before.
+    use_ego_token: bool = True
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50
@@ -111,6 +114,11 @@ class DrivePIConfig(PreTrainedConfig):
     @property
     def num_vision_tokens(self) -> int:
         return (self.bev_size // self.patch_size) ** 2
+
+    @property
+    def num_scene_tokens(self) -> int:
+        """Placeholder tokens in the prefix: the vision tokens, then the ego token if there is one."""
+        return self.num_vision_tokens + int(self.use_ego_token)
 
     @property
     def upsample_factor(self) -> int:

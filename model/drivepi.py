@@ -31,7 +31,7 @@ from .config import DrivePIConfig
 from .encoder import BEVEncoder
 from .generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
 from .heads import ActionDiffusionHead, FlowHead, OccupancyHead
-from .preprocess import SceneBatch, preprocess
+from .preprocess import EGO_FEATURES, NO_COMMAND, SceneBatch, preprocess
 from .projector import BEVDecoder, SpatialProjector
 from .tokenizer import load_tokenizer, stop_token_ids
 
@@ -104,6 +104,25 @@ class Prediction:
     answer: str | None = None
 
 
+class EgoEmbedding(nn.Module):
+    """Ego status (masked), whether it was given, and the one-hot command → one LLM input embedding."""
+
+    # Typical magnitudes of vx, vy (m/s), ax, ay (m/s²) and yaw rate (rad/s), so inputs are O(1).
+    scale = (10.0, 10.0, 3.0, 3.0, 0.5)
+
+    def __init__(self, config: DrivePIConfig) -> None:
+        super().__init__()
+        hidden = config.text_config.hidden_size
+        self.mlp = nn.Sequential(nn.Linear(EGO_FEATURES + 1 + NO_COMMAND + 1, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+
+    def forward(self, ego: torch.Tensor, ego_mask: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        dtype = self.mlp[0].weight.dtype
+        mask = ego_mask.to(dtype)[:, None]
+        status = ego.to(dtype) / torch.tensor(self.scale, dtype=dtype, device=ego.device) * mask
+        one_hot = nn.functional.one_hot(command, NO_COMMAND + 1).to(dtype)
+        return self.mlp(torch.cat([status, mask, one_hot], dim=1))[:, None]  # (B, 1, C_l)
+
+
 class DrivePI(PreTrainedModel):
     """The whole model. ``tokenizer`` is attached by :meth:`from_pretrained` / :func:`build_model`."""
 
@@ -122,6 +141,7 @@ class DrivePI(PreTrainedModel):
         self.projector = SpatialProjector(config)
         self.llm = Qwen2Model(text)
         self.lm_head = nn.Linear(text.hidden_size, text.vocab_size, bias=False)
+        self.ego_embed = EgoEmbedding(config) if config.use_ego_token else None
         # The paper's ablation: heads read h = Σ softmax(w)_i F_i over all hidden states, or the last one.
         self.layer_weights = nn.Parameter(torch.zeros(text.num_hidden_layers + 1)) if config.use_hidden_weighting else None
         self.bev_decoder = BEVDecoder(config)
@@ -152,7 +172,7 @@ class DrivePI(PreTrainedModel):
             raise ValueError(f"tokenizer has {len(tokenizer)} tokens, more than the model's vocab {self.config.text_config.vocab_size}")
         self.config.vision_token_id = vision_id
         self.tokenizer = tokenizer
-        ids = tokenizer(prompts.chat_prefix(self.config.num_vision_tokens), add_special_tokens=False).input_ids
+        ids = tokenizer(prompts.chat_prefix(self.config.num_scene_tokens), add_special_tokens=False).input_ids
         self.prefix_ids = torch.tensor(ids, dtype=torch.long)
         positions = (self.prefix_ids == vision_id).nonzero().flatten()
         self.vision_start = int(positions[0])
@@ -163,16 +183,19 @@ class DrivePI(PreTrainedModel):
 
     # ------------------------------------------------------------------------------------------ forward
 
-    def vision_tokens(self, batch: SceneBatch) -> torch.Tensor:
-        """Scenes → vision tokens [B, N, C_l]."""
-        return self.projector(self.encoder(batch))
+    def scene_tokens(self, batch: SceneBatch) -> torch.Tensor:
+        """Scenes → vision tokens [B, N, C_l], then the ego token if the model has one."""
+        vision = self.projector(self.encoder(batch))
+        if self.ego_embed is None:
+            return vision
+        return torch.cat([vision, self.ego_embed(batch.ego, batch.ego_mask, batch.command)], dim=1)
 
-    def prefix_embeddings(self, vision: torch.Tensor) -> torch.Tensor:
-        """[system tokens][vision tokens] embeddings [B, T, C_l]."""
-        ids = self.prefix_ids.to(vision.device)
-        embeds = self.llm.embed_tokens(ids)[None].expand(vision.shape[0], -1, -1)  # (B, T, C_l)
-        n = vision.shape[1]
-        return torch.cat([embeds[:, : self.vision_start], vision, embeds[:, self.vision_start + n :]], dim=1)
+    def prefix_embeddings(self, scene: torch.Tensor) -> torch.Tensor:
+        """[system tokens][scene tokens] embeddings [B, T, C_l]."""
+        ids = self.prefix_ids.to(scene.device)
+        embeds = self.llm.embed_tokens(ids)[None].expand(scene.shape[0], -1, -1)  # (B, T, C_l)
+        n = scene.shape[1]
+        return torch.cat([embeds[:, : self.vision_start], scene, embeds[:, self.vision_start + n :]], dim=1)
 
     def head_features(self, last_hidden: torch.Tensor, all_hidden: tuple[torch.Tensor, ...] | None) -> torch.Tensor:
         """Hidden states at the vision positions (last layer, or the learned mix) → [B, N, C_l]."""
@@ -186,7 +209,7 @@ class DrivePI(PreTrainedModel):
     def encode(self, batch: SceneBatch) -> PrefixState:
         """One prefix forward for a batch of scenes (all prefixes have the same length)."""
         batch = batch.to(self.device)
-        embeds = self.prefix_embeddings(self.vision_tokens(batch))
+        embeds = self.prefix_embeddings(self.scene_tokens(batch))
         cache = DynamicCache(config=self.config.text_config)
         out = self.llm(inputs_embeds=embeds, cache=cache, use_cache=True,
                        output_hidden_states=self.layer_weights is not None)
@@ -269,7 +292,7 @@ class DrivePI(PreTrainedModel):
         Returns ``lm_logits`` [B, L, V] for the text positions (None without text), ``occupancy``
         logits, ``flow``, ``features`` (F_out, for the action head's loss).
         """
-        embeds = self.prefix_embeddings(self.vision_tokens(batch))
+        embeds = self.prefix_embeddings(self.scene_tokens(batch))
         if text_ids is not None:
             embeds = torch.cat([embeds, self.llm.embed_tokens(text_ids)], dim=1)
         out = self.llm(inputs_embeds=embeds, use_cache=False, output_hidden_states=self.layer_weights is not None)

@@ -17,12 +17,15 @@ from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .deps import RuntimeDep, require_api_key
-from .errors import install_error_handlers
+from .errors import error_body, install_error_handlers
 from .openapi import ERROR_RESPONSES
-from .routes import answer, infer, scenes, system
+from .routes import answer, infer, openai, pictures, scenes, system, world
+from .routes.viewer import install_viewer
 from .runtime import FAILED, READY, WARMING, Runtime
 from .settings import Settings
 
@@ -31,7 +34,8 @@ access_log = logging.getLogger("drivepi.access")
 
 
 class RequestContextMiddleware:
-    """Request id, timing headers, in-flight count, request metrics and a structured access log.
+    """Request id, timing headers, in-flight count, request metrics, a structured access log, and the
+    body bounds every route shares (413 past ``max_body_bytes``, 408 for a body slower than the deadline).
 
     Pure ASGI (not BaseHTTPMiddleware) so streamed responses pass through untouched.
     """
@@ -63,7 +67,13 @@ class RequestContextMiddleware:
 
         self.runtime.inflight += 1
         try:
-            await self.app(scope, receive, send_with_headers)
+            limit = self.runtime.settings.max_body_bytes
+            declared = headers.get(b"content-length", b"")
+            if declared.isdigit() and int(declared) > limit:
+                too_large = error_body("body_too_large", f"body of {int(declared)} bytes exceeds the limit of {limit}")
+                await JSONResponse(too_large, status_code=413)(scope, receive, send_with_headers)
+            else:
+                await self.app(scope, self._bounded_body(receive), send_with_headers)
         finally:
             self.runtime.inflight -= 1
             elapsed = time.perf_counter() - started
@@ -75,6 +85,32 @@ class RequestContextMiddleware:
                 "request_id": request_id, "method": scope["method"], "path": scope["path"], "status": status,
                 "duration_ms": round(elapsed * 1000, 2), "client": (scope.get("client") or ["-"])[0],
             }))
+
+    def _bounded_body(self, receive: Receive) -> Receive:
+        """``receive`` that counts the body (JSON routes too, not only msgpack ones) and gives it until the
+        request deadline to arrive, so a client sending a byte at a time cannot hold a handler forever."""
+        settings = self.runtime.settings
+        deadline = time.monotonic() + settings.request_timeout_s
+        size, complete = 0, False
+
+        async def bounded() -> Message:
+            nonlocal size, complete
+            if complete:  # the body is in: what is left is waiting for a disconnect, which has no deadline
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
+                raise StarletteHTTPException(408, f"body: not received within {settings.request_timeout_s:g} s") from None
+            if message["type"] != "http.request":
+                complete = True
+                return message
+            size += len(message.get("body", b""))
+            if size > settings.max_body_bytes:
+                raise StarletteHTTPException(413, f"body exceeds the limit of {settings.max_body_bytes} bytes")
+            complete = not message.get("more_body", False)
+            return message
+
+        return bounded
 
 
 def create_app(settings: Settings | None = None, runtime: Runtime | None = None) -> FastAPI:
@@ -117,14 +153,19 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     v1.include_router(scenes.router)
     v1.include_router(answer.router)
     v1.include_router(infer.router)
+    v1.include_router(pictures.router)
+    v1.include_router(world.router)
+    v1.include_router(openai.router)
 
     @v1.get("/v1/models", tags=["system"])
     async def models(runtime: RuntimeDep) -> dict:
-        """The model card: preset, sizes, classes, grid, dtype, device, trained or not."""
-        return {"object": "list", "data": [system.model_card(runtime)]}
+        """The model card in OpenAI's list shape: id, object, created, owned_by, then preset, sizes, classes,
+        grid, dtype, device, trained or not."""
+        return {"object": "list", "data": [openai.model_entry(runtime)]}
 
     app.include_router(v1)
     app.include_router(system.router)
+    install_viewer(app)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
                            allow_headers=["*"])

@@ -15,6 +15,9 @@ def build_parser() -> argparse.ArgumentParser:
     from drivepi.model.cli import add_commands as add_model_commands
 
     add_model_commands(subparsers)
+    from drivepi.clients.cli import add_commands as add_client_commands
+
+    add_client_commands(subparsers)
     serve = subparsers.add_parser("serve", add_help=False, help="start the HTTP server (see `drivepi serve --help`)")
     serve.set_defaults(func=run_serve)
     return parser

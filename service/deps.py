@@ -10,7 +10,7 @@ from fastapi import Depends, Request
 
 from .engine import Engine
 from .errors import ApiError
-from .runtime import DRAINING, Runtime
+from .runtime import DRAINING, READY, Runtime
 
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 
@@ -26,6 +26,9 @@ def get_engine(runtime: RuntimeDep) -> Engine:
     """The engine, or 503 while the server loads, warms up or drains."""
     if runtime.phase == DRAINING:
         raise ApiError(503, "draining", "the server is shutting down; retry on another replica", {"Retry-After": "1"})
+    if runtime.engine is not None and not runtime.engine.is_alive and runtime.phase == READY:
+        raise ApiError(503, "engine_dead", "the engine worker died; this replica reports /livez 503 and should be "
+                       "restarted; retry on another replica", {"Retry-After": "1"})
     if not runtime.is_ready:
         raise ApiError(503, "not_ready", f"the server is {runtime.phase}; retry shortly", {"Retry-After": "2"})
     return runtime.engine

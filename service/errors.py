@@ -8,6 +8,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from drivepi.clients.wire import WireError
 
@@ -65,6 +66,8 @@ def from_exception(exc: BaseException) -> ApiError:
         return ApiError(504, "deadline_exceeded", str(exc) or "the request took longer than its deadline")
     if isinstance(exc, Cancelled):
         return ApiError(499, "cancelled", str(exc))
+    if isinstance(exc, ClientDisconnect):  # hung up while sending the body: nobody to answer, nothing to log
+        return ApiError(499, "cancelled", "the client went away while sending the body")
     if isinstance(exc, BatchFailed | EngineError):
         return ApiError(500, exc.kind, str(exc))
     if isinstance(exc, ValueError):
@@ -91,14 +94,17 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def on_http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
-        type_ = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return JSONResponse(error_body(type_, str(exc.detail)), status_code=exc.status_code, headers=exc.headers)
+        type_ = {400: "malformed_body", 404: "not_found", 405: "method_not_allowed", 408: "body_timeout",
+                 413: "body_too_large"}.get(exc.status_code, "http_error")
+        # FastAPI's own 400 is a body it could not parse (e.g. JSON nested too deeply): name the field.
+        message = f"body: {exc.detail}" if exc.status_code == 400 else str(exc.detail)
+        return JSONResponse(error_body(type_, message), status_code=exc.status_code, headers=exc.headers)
 
     async def on_known(_: Request, exc: Exception) -> JSONResponse:
         return _respond(from_exception(exc))
 
     # Registered per class: Starlette's catch-all Exception handler re-raises after responding,
     # which would drop the keep-alive connection for a plain 404 or 429.
-    for known in (ApiError, WireError, EngineError, ValueError, TimeoutError):
+    for known in (ApiError, WireError, EngineError, ValueError, TimeoutError, ClientDisconnect):
         app.add_exception_handler(known, on_known)
     app.add_exception_handler(Exception, on_known)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -41,6 +42,7 @@ class Runtime:
     phase: str = LOADING
     inflight: int = 0
     registering: dict[str, asyncio.Future] = field(default_factory=dict)  # scene id → its decode, while running
+    world_slot: threading.Semaphore = field(default_factory=threading.Semaphore)  # held while generating a world scene
     started: float = field(default_factory=time.time)
 
     @property
@@ -78,13 +80,15 @@ class Runtime:
         self.engine.cache.delete(warm_id)
 
     async def drain(self) -> None:
-        """Stop taking work (readiness 503), let in-flight requests finish within the grace period."""
+        """Stop taking requests (readiness 503), let in-flight ones finish within the grace period, then the engine."""
         if self.phase == DRAINING:
             return
         self.phase = DRAINING
         deadline = time.monotonic() + self.settings.drain_timeout_s
-        if self.engine is not None:
-            await self.engine.drain(self.settings.drain_timeout_s)
+        # Requests first: one in flight may still submit its next stage (the answer after the prefill it
+        # waited for), which a draining engine refuses. New requests already get 503 from get_engine.
         while self.inflight > 0 and time.monotonic() < deadline:
             await asyncio.sleep(0.02)
+        if self.engine is not None:
+            await self.engine.drain(max(0.0, deadline - time.monotonic()))
         log.info("drained: %d requests still in flight", self.inflight)

@@ -87,7 +87,7 @@ def write_world(
             for record in generate_qa(truth, np.random.default_rng([seed_i, 2]), qa_config):
                 qa_file.write(json.dumps(record) + "\n")
             if png:
-                save_png(out / f"{name}_bev.png", bev_image(truth))
+                save_png(out / f"{name}_bev.png", bev_image(truth.labels, truth.flow, truth.trajectory))
                 if scene.cameras:
                     save_png(out / f"{name}_cameras.png", contact_sheet(scene))
             names.append(name)

@@ -78,6 +78,7 @@ class Engine:
         self.healthy = True
         self.fatal_error: BaseException | None = None
         self._inflight: dict[tuple[str, str], WorkItem] = {}  # shared prefill / dense heads work by key
+        self._taken: list[WorkItem] = []  # what this step took from the queues (failed too if the loop dies)
         self._lock = threading.Lock()  # guards the scheduler's queues and _inflight
         self._wake = threading.Condition(self._lock)
         self._stopping = False
@@ -108,10 +109,10 @@ class Engine:
             self.scheduler.is_draining = True
             self._wake.notify()
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        while True:  # checked at least once, so a zero timeout still reports correctly
             with self._lock:
                 busy = self.scheduler.has_work(len(self.batch))
-            if not busy:
+            if not busy or time.monotonic() >= deadline:
                 break
             await asyncio.sleep(0.01)
         self.stop()
@@ -137,7 +138,8 @@ class Engine:
         if self.cache.get(scene_id, count=False) is not None:
             return False
         num_points = 0 if scene.lidar_points is None else len(scene.lidar_points)
-        entry = SceneEntry(preprocess([scene], self.model.config), num_points, len(scene.cameras), time.time())
+        entry = SceneEntry(preprocess([scene], self.model.config), num_points, len(scene.cameras), time.time(),
+                           images=tuple((camera.name, camera.image) for camera in scene.cameras))
         self.cache.put(scene_id, entry)
         return True
 
@@ -259,6 +261,7 @@ class Engine:
             heads = self.scheduler.next_heads(now)
             joiners = self.scheduler.next_joiners(len(self.batch), now)
             dropped = self.scheduler.drain_dropped()
+            self._taken = [*prefills, *heads, *joiners]
         for item, error in dropped:
             if isinstance(error, DeadlineExceeded):
                 self.observer.on_rejection(error.kind)
@@ -341,10 +344,15 @@ class Engine:
 
     def _accept(self, sequence: Sequence, logits, now: float) -> bool:
         """Sample and emit one token; False once the sequence is finished (result or error sent)."""
-        token = sequence.sampler.sample(logits)
         text = sequence.text
-        index = len(text.token_ids)
-        piece = text.add(token)
+        try:
+            token = sequence.sampler.sample(logits)
+            index = len(text.token_ids)
+            piece = text.add(token)
+        except Exception as exc:  # e.g. NaN logits under top-p: this sequence fails, not the worker
+            log.exception("sampling failed")
+            sequence.fail(BatchFailed(f"sampling failed: {exc}"))
+            return False
         if text.finish_reason != "eos_token":
             sequence.emit(TokenEvent(index, token, piece))
             if index == 0:
@@ -396,6 +404,9 @@ class Engine:
             self.scheduler.prefill.clear()
             self.scheduler.heads.clear()
             self.scheduler.waiting.clear()
-        for item in [*queued, *self.batch.sequences]:
+            # Taken by the step that died, or shared work whose item is out of every queue: fail them too,
+            # or their callers wait until their deadline (an await on a prefix has none).
+            taken = [*self._taken, *self._inflight.values()]
+        for item in [*queued, *taken, *self.batch.sequences]:
             item.fail(error)
         self.batch.clear()

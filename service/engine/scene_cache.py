@@ -28,10 +28,15 @@ class SceneEntry:
     prefix: PrefixState | None = None
     occupancy: np.ndarray | None = None  # uint8 [X, Y, Z]
     flow: np.ndarray | None = None  # float16 [X, Y, Z, 2]: what the wire sends, half the memory
+    # The uploaded (name, JPEG/PNG bytes) per camera, for viewers; counted in the cache bound like the rest.
+    images: tuple[tuple[str, bytes], ...] = ()
     scene_bytes: int = field(init=False)
 
     def __post_init__(self) -> None:
-        self.scene_bytes = self.batch.nbytes
+        self.scene_bytes = self.batch.nbytes + sum(len(image) for _, image in self.images)
+
+    def image(self, name: str) -> bytes | None:
+        return next((image for camera, image in self.images if camera == name), None)
 
     @property
     def nbytes(self) -> int:

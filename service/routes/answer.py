@@ -11,7 +11,7 @@ from fastapi import APIRouter, Request
 from fastapi.sse import EventSourceResponse, format_sse_event
 from pydantic import BaseModel, ConfigDict, Field
 
-from drivepi.model.generation import SamplingParams
+from drivepi.model.generation import GenerationResult, SamplingParams
 
 from ..deps import DeadlineDep, EngineDep, RuntimeDep
 from ..engine import Cancelled, TokenStream
@@ -58,6 +58,18 @@ async def answer(sid: str, body: AnswerRequest, request: Request, runtime: Runti
     stream = await start_answer(engine, runtime, sid, body, deadline)
     if body.stream:
         return EventSourceResponse(tgi_events(stream, deadline), headers={"Cache-Control": "no-cache"})
+    result = await collect_answer(stream, request, deadline, started)
+    return {
+        "text": result.text,
+        "finish_reason": result.finish_reason,
+        "usage": usage(result),
+        "timings": {"total_ms": round((time.perf_counter() - started) * 1000, 2)},
+    }
+
+
+async def collect_answer(stream: TokenStream, request: Request, deadline: float, started: float) -> GenerationResult:
+    """The whole answer of a started stream (Cancelled if the client leaves first, TimeoutError past the
+    deadline); records the queue and inference times for the response headers."""
     collecting = asyncio.ensure_future(stream.collect())
     gone = asyncio.ensure_future(client_gone(request))
     try:
@@ -74,12 +86,7 @@ async def answer(sid: str, body: AnswerRequest, request: Request, runtime: Runti
     request.state.inference_s = time.perf_counter() - started
     if sequence is not None and sequence.started is not None:
         request.state.queue_s = sequence.started - sequence.submitted
-    return {
-        "text": result.text,
-        "finish_reason": result.finish_reason,
-        "usage": usage(result),
-        "timings": {"total_ms": round((time.perf_counter() - started) * 1000, 2)},
-    }
+    return result
 
 
 async def client_gone(request: Request) -> None:

@@ -61,7 +61,11 @@ async def infer(request: Request, runtime: RuntimeDep, engine: EngineDep, deadli
         raise ApiError(422, "invalid_parameter", str(exc)) from exc
 
     started = time.perf_counter()
-    sid, _ = await register_scene(scene_bytes, runtime, engine)
+    try:
+        sid, _ = await register_scene(scene_bytes, runtime, engine)
+    except WireError as exc:
+        # The scene is one field of this body: say so, rather than blame the whole body.
+        raise WireError("scene" if exc.field == "body" else f"scene.{exc.field}", exc.reason) from exc
     # All heads and the answer start from the same prefix forward (deduplicated by the engine).
     work = [engine.occupancy(sid, deadline), engine.trajectory(sid, samples, seed, deadline)]
     if question is not None:

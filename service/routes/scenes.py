@@ -1,4 +1,4 @@
-"""Scenes: upload (content-addressed), status, delete, occupancy and trajectory."""
+"""Scenes: upload (content-addressed), status, delete, occupancy and trajectory (pictures: pictures.py)."""
 
 from __future__ import annotations
 
@@ -43,6 +43,7 @@ def scene_status(engine, sid: str) -> dict:
         "status": "ready" if entry.prefix is not None else "pending",
         "num_points": entry.num_points,
         "num_cameras": entry.num_cameras,
+        "cameras": [name for name, _ in entry.images],
         "prefix_tokens": entry.prefix.length if entry.prefix is not None else None,
         "has_occupancy": entry.occupancy is not None,
         "bytes": entry.nbytes,
@@ -74,6 +75,16 @@ async def register_scene(body: bytes, runtime, engine) -> tuple[str, bool]:
     return sid, await asyncio.shield(task)
 
 
+async def store_scene(body: bytes, runtime, engine) -> tuple[str, bool]:
+    """Register a scene body like an upload; a new scene's prefix is computed right away in the background,
+    so the first question finds it cached."""
+    sid, created = await register_scene(body, runtime, engine)
+    if created:
+        task = asyncio.create_task(engine.prefix(sid))
+        task.add_done_callback(lambda t: t.cancelled() or t.exception())
+    return sid, created
+
+
 async def _add_scene(sid: str, body: bytes, runtime, engine) -> bool:
     started = time.perf_counter()
     scene = await asyncio.to_thread(decode_scene, body, runtime.settings.scene_limits())
@@ -87,11 +98,7 @@ async def _add_scene(sid: str, body: bytes, runtime, engine) -> bool:
 async def upload_scene(request: Request, runtime: RuntimeDep, engine: EngineDep) -> JSONResponse:
     """Upload a `drivepi.scene/1` msgpack body; its id is the SHA-256 of the body."""
     body = await read_msgpack_body(request, runtime.settings.max_body_bytes)
-    sid, created = await register_scene(body, runtime, engine)
-    if created:
-        # Prefill eagerly in the background: the first question then finds the prefix cached.
-        task = asyncio.create_task(engine.prefix(sid))
-        task.add_done_callback(lambda t: t.cancelled() or t.exception())
+    sid, created = await store_scene(body, runtime, engine)
     return JSONResponse(scene_status(engine, sid), status_code=201 if created else 200,
                         headers={"Location": f"/v1/scenes/{sid}"})
 

@@ -27,7 +27,8 @@ async def readyz(runtime: RuntimeDep) -> JSONResponse:
     return JSONResponse({"status": "ready" if ready else runtime.phase}, status_code=200 if ready else 503)
 
 
-@router.get("/metrics")
+@router.get("/metrics", response_class=Response, responses={
+    200: {"description": "Prometheus text format", "content": {"text/plain": {"schema": {"type": "string"}}}}})
 async def metrics(runtime: RuntimeDep) -> Response:
     stats = runtime.engine.stats() if runtime.engine is not None else None
     return Response(runtime.metrics.render(stats), media_type=CONTENT_TYPE_LATEST)

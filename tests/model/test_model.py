@@ -32,12 +32,12 @@ def max_diff(a: torch.Tensor, b: torch.Tensor) -> float:
 def test_prefix_state_layout(model, prefix):
     config, text = model.config, model.config.text_config
     n = config.num_vision_tokens
-    assert n == 400
+    assert n == 400 and config.num_scene_tokens == n + 1
     assert prefix.length == model.prefix_ids.numel()
-    # [system tokens][<|vision|> × N] and nothing after them: the question follows in the decode.
-    vision = (model.prefix_ids == config.vision_token_id).nonzero().flatten()
-    assert vision.tolist() == list(range(model.vision_start, model.vision_start + n))
-    assert model.vision_start + n == prefix.length
+    # [system tokens][<|vision|> × N, ego] and nothing after them: the question follows in the decode.
+    scene = (model.prefix_ids == config.vision_token_id).nonzero().flatten()
+    assert scene.tolist() == list(range(model.vision_start, model.vision_start + n + 1))
+    assert model.vision_start + n + 1 == prefix.length
     assert prefix.vision_hidden.shape == (1, n, text.hidden_size)
     head_dim = text.hidden_size // text.num_attention_heads
     assert len(prefix.keys) == len(prefix.values) == text.num_hidden_layers

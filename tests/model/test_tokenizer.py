@@ -66,7 +66,7 @@ def test_data_engine_text_round_trips(tokenizer, text):
 
 def test_chat_template_matches_the_model_prompt(tokenizer, model):
     question = prompts.ACTION_QUESTION
-    n = model.config.num_vision_tokens
+    n = model.config.num_scene_tokens
     messages = [
         {"role": "system", "content": prompts.SYSTEM_PREAMBLE},
         {"role": "user", "content": prompts.VISION_TOKEN * n + "\n" + question},

@@ -155,7 +155,7 @@ def test_cli_arguments_and_command(tmp_path, capsys):
 
 def test_pictures(truths):
     scene, truth = generate_scene(2)
-    bev = bev_image(truth, scale=2)
+    bev = bev_image(truth.labels, truth.flow, truth.trajectory, scale=2)
     assert bev.shape == (400, 400, 3) and bev.dtype == np.uint8
     # The ego sits at the centre of the picture, on the road.
     road = CLASS_COLORS[wire.CLASSES.index("driveable_surface")]

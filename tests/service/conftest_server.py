@@ -27,11 +27,12 @@ import httpx
 import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
 
-from drivepi.clients.wire import Camera, Ego, Scene, encode_scene
+from drivepi.clients.nuscenes import scene_from_frame
+from drivepi.clients.wire import Ego, Scene, encode_scene
 
 MSGPACK = {"content-type": "application/msgpack"}
 NUSCENES_SAMPLE = Path("/work/shared/data/nuscenes-sample")
-STARTUP_TIMEOUT_S = 90.0  # model load on two shared CPU cores
+STARTUP_TIMEOUT_S = 180.0  # model load on two shared CPU cores, with other tests beside it
 
 
 def free_port() -> int:
@@ -95,7 +96,8 @@ class ServerProcess:
         return self.process.returncode
 
     def log(self) -> str:
-        self._log.flush()
+        if not self._log.closed:  # stop() closes it; the file is still there to read
+            self._log.flush()
         return Path(self._log.name).read_text(errors="replace")[-4000:]
 
 
@@ -113,22 +115,10 @@ def lidar_scene(seed: int, num_points: int = 2_000) -> Scene:
 
 
 def nuscenes_scene(folder: Path = NUSCENES_SAMPLE) -> Scene | None:
-    """The real nuScenes keyframe: LiDAR moved from the LIDAR_TOP frame to the ego frame, six JPEGs."""
-    frame_file = folder / "frame.json"
-    if not frame_file.exists():
+    """The real nuScenes keyframe through the client's adapter: LiDAR in the ego frame, six JPEGs."""
+    if not (folder / "frame.json").exists():
         return None
-    frame = json.loads(frame_file.read_text())
-    raw = np.fromfile(folder / frame["lidar"]["file"], dtype=np.float32).reshape(-1, 5)  # (N, 5) x y z i ring
-    lidar_to_ego = np.asarray(frame["lidar"]["lidar_to_ego"], dtype=np.float64)  # (4, 4)
-    xyz = raw[:, :3] @ lidar_to_ego[:3, :3].T + lidar_to_ego[:3, 3]  # (N, 3) in the ego frame
-    # One sweep: column 4 (the ring number in nuScenes) becomes the time lag, 0 s.
-    points = np.column_stack([xyz, raw[:, 3], np.zeros(len(raw))]).astype(np.float32)  # (N, 5)
-    cameras = [
-        Camera(cam["name"], (folder / cam["file"]).read_bytes(), np.asarray(cam["intrinsics"]),
-               np.asarray(cam["cam_to_ego"]))
-        for cam in frame["cameras"]
-    ]
-    return Scene(points, cameras, Ego((5.0, 0.0), (0.0, 0.0), 0.0, "straight"), frame["timestamp"])
+    return scene_from_frame(folder, ego=Ego((5.0, 0.0), (0.0, 0.0), 0.0, "straight"))
 
 
 def upload(client: httpx.Client, scene: Scene | bytes) -> str:

@@ -1,0 +1,151 @@
+"""Evaluating DrivePI on held-out world scenes: the paper's occupancy/flow, planning and text tables.
+
+Held-out scenes come from a world seed other than training's (training uses seed 0 by default,
+evaluation 1000), so no evaluated scene was ever trained on. Each scene is encoded once; the dense
+heads and the planner read that prefix, and every question is answered greedily from a copy of it.
+
+- occupancy and flow: RayIoU@1/2/4 m and their mean (rays from the scene's LiDAR origins), mAVE,
+  OccScore, and voxel mIoU;
+- planning (the action head): L2 and collision rate at 1/2/3 s, ST-P3/VAD averaged over the horizon.
+  Obstacles at each future step are the ground-truth agent boxes moved at their constant velocity;
+- text: occupancy-status, occupancy-class and action accuracy, flow error from text, trajectory L2 from
+  text, and exact match over the short-answer questions (status, class, action), nuScenes-QA style.
+
+Example::
+
+    report = evaluate(load_default(), num_scenes=20)
+    print(format_tables(report))
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from drivepi.clients.wire import NUM_WAYPOINTS, WAYPOINT_DT
+
+from .drivepi import DrivePI
+from .generation import SamplingParams
+from .metrics import PlanningAccumulator, QAAccumulator, bev_obstacles_from_boxes
+from .metrics.ray import RayIoUAccumulator
+from .metrics.voxel import VoxelIoUAccumulator
+from .preprocess import preprocess
+from .world import WorldConfig, generate_scene
+from .world.dataengine import QAConfig, generate_qa
+from .world.files import scene_seed
+from .world.groundtruth import GroundTruth
+
+EVAL_SEED = 1000
+TEXT_TASKS = ("status", "class", "action", "trajectory")
+SHORT_ANSWER_TASKS = ("status", "class", "action")
+
+# The paper's nuScenes figures for its 0.5B model, for context only: not the same data.
+PAPER_NUSCENES = {"RayIoU": 49.3, "mAVE": 0.509, "status_accuracy": 86.0, "action_accuracy": 83.8, "L2_avg": 0.49}
+
+
+@dataclass
+class EvalConfig:
+    num_scenes: int = 50
+    seed: int = EVAL_SEED
+    num_status: int = 8
+    num_class: int = 8
+    max_new_tokens: int = 96
+    text: bool = True  # answer the QA questions (the slow part)
+
+
+def future_obstacles(truth: GroundTruth) -> np.ndarray:
+    """bool [6, 200, 200]: the agents' boxes at each waypoint time, moved at their constant velocity."""
+    boxes = truth.boxes.astype(np.float64)
+    maps = []
+    for step in range(1, NUM_WAYPOINTS + 1):
+        centres = boxes[:, :2] + boxes[:, 7:9] * step * WAYPOINT_DT
+        maps.append(bev_obstacles_from_boxes(centres, boxes[:, 3:5], boxes[:, 6]))
+    return np.stack(maps)
+
+
+def held_out_scenes(config: EvalConfig) -> Iterator[tuple[int, object, GroundTruth]]:
+    for index in range(config.num_scenes):
+        seed = scene_seed(config.seed, index)
+        scene, truth = generate_scene(seed, WorldConfig(), name=f"eval_{index:05d}")
+        yield seed, scene, truth
+
+
+@torch.no_grad()
+def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool = False) -> dict[str, dict[str, float]]:
+    """The three tables as ``{"occupancy": {...}, "planning": {...}, "text": {...}}``."""
+    model.eval()
+    rays, voxels, planning, qa = RayIoUAccumulator(), VoxelIoUAccumulator(), PlanningAccumulator(), QAAccumulator()
+    params = SamplingParams(max_new_tokens=config.max_new_tokens)
+    for done, (seed, scene, truth) in enumerate(held_out_scenes(config), 1):
+        prefix = model.encode(preprocess([scene], model.config))
+        heads = model.run_heads(prefix, seed=0)
+        labels = heads.occupancy[0].cpu().numpy()
+        flow = heads.flow[0].float().cpu().numpy()
+        rays.update(labels, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
+        voxels.update(labels, truth.labels)
+        planning.update(heads.trajectory[0, 0].float().cpu().numpy(), truth.trajectory, future_obstacles(truth))
+        if config.text:
+            qa_config = QAConfig(num_status=config.num_status, num_class=config.num_class)
+            for record in generate_qa(truth, np.random.default_rng(seed), qa_config):
+                if record["task"] not in TEXT_TASKS:
+                    continue
+                answer = model.generate(prefix, record["question"], params).text
+                qa.update(record["task"], answer, record["answer"])
+                if record["task"] in SHORT_ANSWER_TASKS:
+                    qa.update("exact", answer, record["answer"])
+        if progress:
+            print(f"\reval: {done}/{config.num_scenes} scenes", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    occupancy = {**rays.compute(), **voxels.compute()}
+    report = {
+        "occupancy": {k: occupancy[k] for k in ("RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore",
+                                                 "mIoU", "IoU_geo")},
+        "planning": planning.compute(),
+        "text": {},
+        "scenes": {"num_scenes": float(config.num_scenes), "seed": float(config.seed)},
+    }
+    if config.text:
+        report["text"] = qa.compute()
+    return report
+
+
+def _cell(value: float, digits: int = 1) -> str:
+    return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+def format_tables(report: dict[str, dict[str, float]]) -> str:
+    """The paper's three tables in Markdown."""
+    occ, plan, text = report["occupancy"], report["planning"], report["text"]
+    lines = [
+        f"Held-out world scenes: {int(report['scenes']['num_scenes'])} (seed {int(report['scenes']['seed'])})",
+        "",
+        "| RayIoU | RayIoU@1 | RayIoU@2 | RayIoU@4 | mAVE | OccScore | voxel mIoU | IoU (geometry) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| " + " | ".join([_cell(occ["RayIoU"]), _cell(occ["RayIoU@1"]), _cell(occ["RayIoU@2"]), _cell(occ["RayIoU@4"]),
+                          _cell(occ["mAVE"], 3), _cell(occ["OccScore"]), _cell(occ["mIoU"]), _cell(occ["IoU_geo"])]) + " |",
+        "",
+        "| L2@1s | L2@2s | L2@3s | L2 avg | Col@1s | Col@2s | Col@3s | Col avg |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| " + " | ".join([_cell(plan.get(k), 2) for k in ("L2@1s", "L2@2s", "L2@3s", "L2_avg")]
+                         + [_cell(plan.get(k), 2) for k in ("Collision@1s", "Collision@2s", "Collision@3s", "Collision_avg")]) + " |",
+    ]
+    if text:
+        lines += [
+            "",
+            "| status acc. | class acc. | flow error (m/s) | action acc. | text traj. L2 avg | traj. parsed | exact match |",
+            "|---:|---:|---:|---:|---:|---:|---:|",
+            "| " + " | ".join([_cell(text.get("status_accuracy")), _cell(text.get("class_accuracy")),
+                              _cell(text.get("flow_error"), 2), _cell(text.get("action_accuracy")),
+                              _cell(text.get("trajectory/L2_avg"), 2), _cell(text.get("trajectory/parsed")),
+                              _cell(text.get("exact_match"))]) + " |",
+        ]
+    return "\n".join(lines)
+
+
+__all__ = ["EVAL_SEED", "EvalConfig", "PAPER_NUSCENES", "evaluate", "format_tables", "future_obstacles"]

@@ -1,0 +1,167 @@
+"""Training and evaluation: losses fall, stages freeze what they should, runs resume and reproduce,
+checkpoints hold no pickle, and the evaluation prints the paper's tables.
+
+A smaller-than-tiny model (50×50 BEV, small images) keeps every step around a second on two cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from drivepi.clients.wire import Ego
+from drivepi.model.checkpoint import DEFAULT_DIR, build_model, load_model
+from drivepi.model.config import DrivePIConfig
+from drivepi.model.evaluate import EvalConfig, evaluate, format_tables, future_obstacles
+from drivepi.model.losses import total_loss
+from drivepi.model.preprocess import preprocess
+from drivepi.model.tokenizer import load_tokenizer
+from drivepi.model.train import (
+    STAGE_TASKS,
+    TrainConfig,
+    Trainer,
+    WorldStream,
+    trainable_parameters,
+    training_step,
+)
+from drivepi.model.world import QAConfig, generate_scene
+
+
+@pytest.fixture(scope="module")
+def small_config() -> DrivePIConfig:
+    return DrivePIConfig.from_preset("tiny", bev_size=50, bev_channels=32, camera_channels=16, image_size=[48, 88],
+                                     pillar_channels=16, action_hidden=64)
+
+
+@pytest.fixture(scope="module")
+def small_checkpoint(tmp_path_factory, small_config) -> Path:
+    path = tmp_path_factory.mktemp("small") / "init"
+    build_model(small_config, load_tokenizer(DEFAULT_DIR), seed=0).save_pretrained(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def samples(small_config):
+    stream = iter(WorldStream(small_config, seed=0, start=0, qa=QAConfig()))
+    return [next(stream), next(stream)]
+
+
+def test_world_stream_is_reproducible_and_covers_every_task(small_config, samples):
+    again = next(iter(WorldStream(small_config, seed=0, start=0, qa=QAConfig())))
+    assert torch.equal(again.labels, samples[0].labels) and again.qa == samples[0].qa
+    assert {r["task"] for r in samples[0].qa} == {"status", "class", "action", "trajectory", "caption"}
+    other = next(iter(WorldStream(small_config, seed=1, start=0, qa=QAConfig())))
+    assert not torch.equal(other.labels, samples[0].labels)
+
+
+def test_repeated_steps_on_one_batch_lower_every_loss(small_checkpoint, samples):
+    torch.manual_seed(0)
+    model = load_model(small_checkpoint).train()
+    optimizer = torch.optim.AdamW(trainable_parameters(model, "finetune"), lr=3e-3)
+    history = []
+    for _ in range(12):
+        terms = training_step(model, samples, STAGE_TASKS["finetune"], 6, np.random.default_rng(0))
+        optimizer.zero_grad()
+        total_loss(terms).backward()
+        optimizer.step()
+        history.append({k: float(v.detach()) for k, v in terms.items()})
+    for term in ("lm", "occ"):
+        assert history[-1][term] < 0.8 * history[0][term], (term, history[0][term], history[-1][term])
+    assert history[-1]["flow"] < history[0]["flow"]
+
+
+@pytest.mark.parametrize("stage", ["encoder", "align", "finetune"])
+def test_stages_train_what_the_paper_says(small_checkpoint, samples, stage):
+    model = load_model(small_checkpoint).train()
+    trainable_parameters(model, stage)
+    total_loss(training_step(model, samples[:1], STAGE_TASKS[stage], 2, np.random.default_rng(0))).backward()
+
+    def has_grad(module: torch.nn.Module) -> bool:
+        return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+
+    assert has_grad(model.projector)
+    assert has_grad(model.encoder) == (stage == "encoder")
+    assert has_grad(model.llm.layers) == (stage != "align")
+    assert has_grad(model.heads) == (stage != "align")
+    assert has_grad(model.lm_head) == (stage == "finetune")  # tied to the embeddings
+
+
+def test_a_run_resumes_where_it_stopped_and_reproduces(tmp_path, small_checkpoint):
+    def config(out: Path, steps: dict[str, int]) -> TrainConfig:
+        return TrainConfig(out_dir=str(out), init=str(small_checkpoint), steps=steps, batch_size=1,
+                           questions_per_scene=2, checkpoint_every=1, loader_workers=0, warmup_steps=1)
+
+    Trainer(config(tmp_path / "a", {"encoder": 1, "align": 1})).train()
+    resumed = Trainer(config(tmp_path / "a", {"encoder": 1, "align": 1, "finetune": 1}))
+    assert resumed.state["step"] == 2
+    resumed.train()
+    straight = Trainer(config(tmp_path / "b", {"encoder": 1, "align": 1, "finetune": 1}))
+    straight.train()
+
+    def records(run: str) -> list[dict]:
+        return [json.loads(line) for line in (tmp_path / run / "losses.jsonl").read_text().splitlines()]
+
+    a, b = records("a"), records("b")
+    assert [r["step"] for r in a] == [1, 2, 3] and [r["stage"] for r in a] == ["encoder", "align", "finetune"]
+    for x, y in zip(a, b):  # the same seed gives the same run, interrupted or not
+        assert x["loss"] == pytest.approx(y["loss"], rel=1e-4)
+    checkpoint = tmp_path / "a" / "checkpoint"
+    assert load_model(checkpoint).config.trained
+    assert (tmp_path / "a" / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for path in checkpoint.iterdir():  # safetensors and JSON only: nothing that unpickles
+        assert path.suffix in {".safetensors", ".json", ".jinja"}, path
+
+
+def test_ego_token_reaches_the_text_but_not_the_dense_heads(small_checkpoint):
+    model = load_model(small_checkpoint)
+    scene, _ = generate_scene(3)
+    states = []
+    for command in ("left", "right"):
+        ego = dataclasses.replace(scene.ego or Ego(), command=command)
+        states.append(model.encode(preprocess([dataclasses.replace(scene, ego=ego)], model.config)))
+    assert torch.equal(states[0].vision_hidden, states[1].vision_hidden)  # causal: vision comes first
+    assert not torch.allclose(states[0].keys[0][:, :, -1], states[1].keys[0][:, :, -1])
+
+
+def test_future_obstacles_move_with_the_agents():
+    _, truth = generate_scene(5)
+    maps = future_obstacles(truth)
+    assert maps.shape == (6, 200, 200) and maps.any()
+    moving = np.linalg.norm(truth.boxes[:, 7:9], axis=1) > 1.0
+    if moving.any():
+        assert not np.array_equal(maps[0], maps[-1])
+
+
+def test_evaluation_reports_the_three_tables(small_checkpoint):
+    report = evaluate(load_model(small_checkpoint), EvalConfig(num_scenes=1, max_new_tokens=4, num_status=2, num_class=2))
+    assert {"RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore", "mIoU"} <= set(report["occupancy"])
+    assert 0.0 <= report["occupancy"]["RayIoU"] <= 100.0
+    assert {"L2@1s", "L2@2s", "L2@3s", "L2_avg", "Collision_avg"} <= set(report["planning"])
+    assert report["text"]["num/status"] == 2 and report["text"]["num/action"] == 1
+    tables = format_tables(report)
+    assert tables.count("\n|---:") == 3 and "RayIoU@2" in tables and "action acc." in tables
+
+
+def test_eval_command_writes_json(tmp_path, small_checkpoint):
+    out = tmp_path / "report.json"
+    result = subprocess.run(
+        [sys.executable, "-c", "from drivepi.service.cli import main; main()", "eval", "--model", str(small_checkpoint), "--scenes", "1",
+         "--no-text", "--json", str(out)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "| RayIoU |" in result.stdout
+    assert set(json.loads(out.read_text())) == {"occupancy", "planning", "text", "scenes"}
+
+
+def test_train_command_rejects_unknown_stages(tmp_path):
+    result = subprocess.run([sys.executable, "-c", "from drivepi.service.cli import main; main()", "train", "--out", str(tmp_path),
+                             "--steps", "warmup=3"], capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0 and "warmup" in result.stderr
