@@ -104,7 +104,7 @@ def transformers_throughput(model: DrivePI, llm: Qwen2ForCausalLM, vision: dict[
     """Sequential ``generate()`` on prefix + question embeddings: (seconds, tokens, answers equal to the reference)."""
     def run(scene_id: str, question: str, new_tokens: int) -> list[int]:
         question_ids = torch.tensor([model.question_ids(question)], device=model.device)
-        embeds = torch.cat([model.prefix_embeddings(vision[scene_id]), model.llm.embed_tokens(question_ids)], dim=1)
+        embeds = torch.cat([model.prefix_embeddings(vision[scene_id]), model.text_embeddings(question_ids)], dim=1)
         mask = torch.ones(embeds.shape[:2], dtype=torch.long, device=model.device)  # (1, T)
         out = llm.generate(inputs_embeds=embeds, attention_mask=mask, max_new_tokens=new_tokens,
                            do_sample=False, pad_token_id=0, eos_token_id=None)

@@ -241,11 +241,9 @@ def run_plan(args: argparse.Namespace) -> None:
 def run_bev(args: argparse.Namespace) -> None:
     from .wire import image_size
 
-    params = {key: value for key, value in (("z_min", args.z_min), ("z_max", args.z_max)) if value is not None}
     with connect(args) as client:
         sid = resolve_scene(client, args.scene)
-        # Client._request: retries 429/503 and re-uploads a file-given scene the server lost.
-        png = client._request("GET", f"/v1/scenes/{sid}/bev.png", sid=sid, params=params).content
+        png = client.bev_png(sid, args.z_min, args.z_max)
     width, height = image_size(png, "bev.png")
     args.out.write_bytes(png)
     print(f"wrote {args.out} ({width}×{height} PNG of scene {sid})")

@@ -193,6 +193,11 @@ class Client(_Base):
         params = {"samples": samples, **({"seed": seed} if seed is not None else {})}
         return Trajectory.from_json(self._request("GET", f"/v1/scenes/{sid}/trajectory", sid=sid, params=params).json())
 
+    def bev_png(self, sid: str, z_min: float | None = None, z_max: float | None = None) -> bytes:
+        """The bird's-eye picture of the predicted occupancy, flow and plan (PNG bytes), height-sliced."""
+        params = {key: value for key, value in (("z_min", z_min), ("z_max", z_max)) if value is not None}
+        return self._request("GET", f"/v1/scenes/{sid}/bev.png", sid=sid, params=params).content
+
     def infer(self, scene: Scene | bytes, question: str | None = None, **params: Any) -> InferResult:
         """Every head (and an answer) for a scene in one round trip."""
         sid, body = self._scene_body(scene)
@@ -281,6 +286,10 @@ class AsyncClient(_Base):
         params = {"samples": samples, **({"seed": seed} if seed is not None else {})}
         response = await self._request("GET", f"/v1/scenes/{sid}/trajectory", sid=sid, params=params)
         return Trajectory.from_json(response.json())
+
+    async def bev_png(self, sid: str, z_min: float | None = None, z_max: float | None = None) -> bytes:
+        params = {key: value for key, value in (("z_min", z_min), ("z_max", z_max)) if value is not None}
+        return (await self._request("GET", f"/v1/scenes/{sid}/bev.png", sid=sid, params=params)).content
 
     async def infer(self, scene: Scene | bytes, question: str | None = None, **params: Any) -> InferResult:
         sid, body = self._scene_body(scene)

@@ -90,6 +90,8 @@ class DrivePIConfig(PreTrainedConfig):
     # One more scene token after the BEV patches: an embedding of the ego status and the driving command,
     # so text answers (the safe action, the trajectory) can read what only the planner head saw before.
     use_ego_token: bool = True
+    # Give a written <OCC>(i, j, k)</OCC> the place embedding of the vision token it names (PositionGrounding).
+    use_position_grounding: bool = True
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50

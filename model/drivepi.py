@@ -32,7 +32,7 @@ from .encoder import BEVEncoder
 from .generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
 from .heads import ActionDiffusionHead, FlowHead, OccupancyHead
 from .preprocess import EGO_FEATURES, NO_COMMAND, SceneBatch, preprocess
-from .projector import BEVDecoder, SpatialProjector
+from .projector import BEVDecoder, PositionGrounding, SpatialProjector
 from .tokenizer import load_tokenizer, stop_token_ids
 
 
@@ -142,6 +142,7 @@ class DrivePI(PreTrainedModel):
         self.llm = Qwen2Model(text)
         self.lm_head = nn.Linear(text.hidden_size, text.vocab_size, bias=False)
         self.ego_embed = EgoEmbedding(config) if config.use_ego_token else None
+        self.grounding = PositionGrounding(config) if config.use_position_grounding else None
         # The paper's ablation: heads read h = Σ softmax(w)_i F_i over all hidden states, or the last one.
         self.layer_weights = nn.Parameter(torch.zeros(text.num_hidden_layers + 1)) if config.use_hidden_weighting else None
         self.bev_decoder = BEVDecoder(config)
@@ -177,6 +178,29 @@ class DrivePI(PreTrainedModel):
         positions = (self.prefix_ids == vision_id).nonzero().flatten()
         self.vision_start = int(positions[0])
         self.stop_ids = frozenset(stop_token_ids(tokenizer))
+        self.occ_open_id, self.occ_close_id = tokenizer.convert_tokens_to_ids([prompts.OCC_OPEN, prompts.OCC_CLOSE])
+
+    def text_embeddings(self, input_ids: torch.Tensor) -> torch.Tensor:
+        """Token embeddings [B, L, C_l], each ``</OCC>`` closing a valid position plus that voxel's grounding."""
+        embeds = self.llm.embed_tokens(input_ids)
+        if self.grounding is None:
+            return embeds
+        closes = (input_ids == self.occ_close_id).nonzero().tolist()  # decode steps: almost always none
+        found, places = [], []
+        for row, col in closes:
+            opens = (input_ids[row, :col] == self.occ_open_id).nonzero()
+            if len(opens) == 0:
+                continue
+            span = self.tokenizer.decode(input_ids[row, int(opens[-1]) : col + 1].tolist())
+            voxels = prompts.parse_positions(span)
+            if len(voxels) == 1 and all(0 <= v < n for v, n in zip(voxels[0], self.config.occupancy_grid)):
+                found.append((row, col))
+                places.append(voxels[0])
+        if not found:
+            return embeds
+        rows, cols = torch.tensor(found, device=embeds.device).T
+        grounding = self.grounding(torch.tensor(places, device=embeds.device))
+        return embeds.index_put((rows, cols), embeds[rows, cols] + grounding)
 
     def question_ids(self, question: str) -> list[int]:
         return self.tokenizer(prompts.chat_question(question), add_special_tokens=False).input_ids
@@ -223,8 +247,8 @@ class DrivePI(PreTrainedModel):
     def decode_tokens(self, input_ids: torch.Tensor, cache: DynamicCache, attention_mask: torch.Tensor | None = None,
                       position_ids: torch.Tensor | None = None) -> torch.Tensor:
         """Extend ``cache`` by ``input_ids`` [B, L]; next-token logits [B, V] of the last position."""
-        out = self.llm(input_ids=input_ids, cache=cache, use_cache=True, attention_mask=attention_mask,
-                       position_ids=position_ids)
+        out = self.llm(inputs_embeds=self.text_embeddings(input_ids), cache=cache, use_cache=True,
+                       attention_mask=attention_mask, position_ids=position_ids)
         logits = self.lm_head(out.last_hidden_state[:, -1])
         # Embedding rows past the tokenizer (padding to a round vocab size) are never valid tokens.
         logits[:, len(self.tokenizer):] = float("-inf")
@@ -294,7 +318,7 @@ class DrivePI(PreTrainedModel):
         """
         embeds = self.prefix_embeddings(self.scene_tokens(batch))
         if text_ids is not None:
-            embeds = torch.cat([embeds, self.llm.embed_tokens(text_ids)], dim=1)
+            embeds = torch.cat([embeds, self.text_embeddings(text_ids)], dim=1)
         out = self.llm(inputs_embeds=embeds, use_cache=False, output_hidden_states=self.layer_weights is not None)
         features = self.bev_decoder(self.head_features(out.last_hidden_state, out.hidden_states))
         lm_logits = None

@@ -6,16 +6,31 @@ Every head has the same contract: ``forward`` (features → raw outputs), ``loss
 
 from __future__ import annotations
 
+import math
+
 import torch
 from diffusers import DDIMScheduler
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from torch import nn
 
-from drivepi.clients.wire import NUM_WAYPOINTS, WAYPOINT_DT
+from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS, RANGE_MIN, VOXEL_SIZE, WAYPOINT_DT
 
 from . import losses
 from .config import DrivePIConfig
 from .preprocess import EGO_FEATURES, NO_COMMAND
+
+# The ego car (nuScenes' Renault Zoe, x from the rear axle) up to its roof LiDAR. Occupancy describes the
+# surroundings: as in Occ3D, these voxels are never occupied, and a ray from the LiDAR starts inside them.
+EGO_CLEARANCE_MIN = (-0.742, -0.925, 0.2)  # m, above the road surface voxel
+EGO_CLEARANCE_MAX = (3.342, 0.925, 2.2)  # m, the LiDAR sits at 1.84 m
+
+
+def ego_clearance(grid: tuple[int, int, int]) -> tuple[slice, slice, slice]:
+    """Index slices of the voxels whose centre lies in the space the ego car and its LiDAR take up."""
+    return tuple(
+        slice(max(0, math.ceil((low - origin) / VOXEL_SIZE - 0.5)), min(n, math.floor((high - origin) / VOXEL_SIZE - 0.5) + 1))
+        for low, high, origin, n in zip(EGO_CLEARANCE_MIN, EGO_CLEARANCE_MAX, RANGE_MIN, grid)
+    )
 
 
 class OccupancyHead(nn.Module):
@@ -38,7 +53,9 @@ class OccupancyHead(nn.Module):
         return losses.occupancy_loss(logits, target.long(), lovasz_max_voxels=200_000)
 
     def decode(self, logits: torch.Tensor) -> torch.Tensor:
-        return logits.argmax(dim=-1).to(torch.uint8)  # (B, X, Y, Z)
+        labels = logits.argmax(dim=-1).to(torch.uint8)  # (B, X, Y, Z)
+        labels[(slice(None), *ego_clearance(tuple(labels.shape[1:])))] = FREE_LABEL
+        return labels
 
 
 class FlowHead(nn.Module):

@@ -17,16 +17,22 @@ from torch import nn
 from .config import DrivePIConfig
 
 
-def sincos_2d(rows: int, cols: int, dim: int) -> torch.Tensor:
-    """Fixed 2D sin-cos position embedding [rows·cols, dim]: half the channels encode the row, half the column."""
+def sincos_embedding(row: torch.Tensor, col: torch.Tensor, dim: int) -> torch.Tensor:
+    """Fixed 2D sin-cos embedding [N, dim] of N (row, column) pairs: half the channels encode the row, half the column."""
     if dim % 4:
         raise ValueError(f"embedding width {dim} must be a multiple of 4")
     quarter = dim // 4
     frequencies = 1.0 / (10000 ** (torch.arange(quarter, dtype=torch.float64) / quarter))
-    row, col = torch.meshgrid(torch.arange(rows, dtype=torch.float64), torch.arange(cols, dtype=torch.float64), indexing="ij")
-    row_angles = row.flatten()[:, None] * frequencies  # (N, dim/4)
-    col_angles = col.flatten()[:, None] * frequencies
-    return torch.cat([row_angles.sin(), row_angles.cos(), col_angles.sin(), col_angles.cos()], dim=1).float()
+    row_angles = row.double().flatten()[:, None] * frequencies  # (N, dim/4)
+    col_angles = col.double().flatten()[:, None] * frequencies
+    embedding = torch.cat([row_angles.sin(), row_angles.cos(), col_angles.sin(), col_angles.cos()], dim=1).float()
+    return embedding * (4 / math.sqrt(dim))  # near a token embedding's size: neither content nor place drowns
+
+
+def sincos_2d(rows: int, cols: int, dim: int) -> torch.Tensor:
+    """:func:`sincos_embedding` of every cell of a rows × cols grid, row-major: [rows·cols, dim]."""
+    row, col = torch.meshgrid(torch.arange(rows), torch.arange(cols), indexing="ij")
+    return sincos_embedding(row, col, dim)
 
 
 def patchify(bev: torch.Tensor, patch: int) -> torch.Tensor:
@@ -62,9 +68,8 @@ class SpatialProjector(nn.Module):
         query = self.norm(patches.mean(dim=2)).reshape(b * n, 1, c)
         pooled, _ = self.attention(query, keys, keys, need_weights=False)  # (B·N, 1, C)
         tokens = self.to_llm(pooled.view(b, n, c) + patches.mean(dim=2))  # (B, N, C_l)
-        # Computed per call (400×C_l, negligible) rather than kept as a buffer that checkpoints would carry;
-        # scaled near a token embedding's size so neither content nor position drowns the other.
-        position = sincos_2d(self.side, self.side, self.width) * (4 / math.sqrt(self.width))
+        # Computed per call (400×C_l, negligible) rather than kept as a buffer that checkpoints would carry.
+        position = sincos_2d(self.side, self.side, self.width)
         return tokens + position.to(tokens)
 
 
@@ -78,3 +83,27 @@ class BEVDecoder(nn.Module):
 
     def forward(self, vision_hidden: torch.Tensor) -> torch.Tensor:
         return unpatchify(self.expand(vision_hidden), self.patch, self.side)
+
+
+class PositionGrounding(nn.Module):
+    """The place embedding of a written grid position ``<OCC>(i, j, k)</OCC>``, added to its ``</OCC>`` token.
+
+    It is the very sin-cos embedding the vision token of the voxel's patch carries, plus learned
+    embeddings of where the voxel sits inside that patch and of its height. So a question's position and
+    the token that sees it share a feature an attention head can match directly, instead of the model
+    having to learn to read three multi-digit numbers and turn them into a place on the grid first.
+    """
+
+    def __init__(self, config: DrivePIConfig) -> None:
+        super().__init__()
+        self.voxels_per_patch = config.upsample_factor * config.patch_size  # along x and y
+        self.width = config.text_config.hidden_size
+        self.within_patch = nn.Embedding(self.voxels_per_patch**2, self.width)
+        self.height = nn.Embedding(config.occupancy_grid[2], self.width)
+
+    def forward(self, voxels: torch.Tensor) -> torch.Tensor:
+        """Grid indices [N, 3] (long) → embeddings [N, C_l]."""
+        p = self.voxels_per_patch
+        i, j, k = voxels.unbind(dim=1)
+        place = sincos_embedding(i // p, j // p, self.width).to(self.height.weight)
+        return place + self.within_patch((i % p) * p + j % p) + self.height(k)

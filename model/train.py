@@ -178,7 +178,7 @@ def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], 
         labels = torch.cat([F.pad(t, (0, length - t.shape[1]), value=LM_IGNORE_INDEX) for _, t in encoded])
         # Right padding needs no attention mask: pads come after every real token of their row.
         cache.batch_repeat_interleave(questions)
-        text = model.llm(input_ids=ids, cache=cache, use_cache=True)
+        text = model.llm(inputs_embeds=model.text_embeddings(ids), cache=cache, use_cache=True)
         terms["lm"] = sequence_lm_loss(model.lm_head(text.last_hidden_state), labels)
     return terms
 

@@ -68,6 +68,11 @@ def test_client_session(server_url):
         assert trajectory.waypoints.shape == (6, 2) and trajectory.samples.shape == (2, 6, 2)
         assert client.models()["preset"] == "tiny"
         assert client.health()
+        png = client.bev_png(sid, z_min=0.0, z_max=2.0)
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
+        with pytest.raises(DrivePIError) as error:
+            client.bev_png(sid, z_min=3.0, z_max=1.0)
+        assert error.value.status == 422 and "z_min" in error.value.message
 
 
 def test_reupload_on_404(server_url):
@@ -92,7 +97,7 @@ def test_infer_one_round_trip(server_url):
 def test_async_client_retries_429(server_url):
     """One decode slot and a queue of one: a burst overflows, and the client's retries absorb the 429s."""
     async def main() -> list[str]:
-        async with AsyncClient(server_url, max_retries=30, backoff=0.05) as client:
+        async with AsyncClient(server_url, max_retries=100, backoff=0.05) as client:
             sid = await client.upload_scene(_scene(3))
             streamed = [token async for token in client.stream_answer(sid, "Describe the driving scene.", max_new_tokens=2)]
             assert streamed

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from drivepi.clients.wire import FREE_LABEL, GRID_SHAPE, Camera, Scene, WireError
-from drivepi.model import DrivePIConfig, Prediction
+from drivepi.model import DrivePIConfig, Prediction, prompts
 from drivepi.model.checkpoint import build_model
 from drivepi.model.drivepi import PrefixState
 from drivepi.model.generation import SamplingParams
@@ -218,8 +218,10 @@ def test_gradients_reach_every_trainable_part(model, scenes):
     config = DrivePIConfig.from_preset("tiny", use_hidden_weighting=True)
     net = build_model(config, model.tokenizer, seed=1).train()
     batch = preprocess(scenes[:1], config)
-    answer = model.tokenizer("Go straight.", add_special_tokens=False).input_ids
-    text_ids = torch.tensor([model.question_ids(QUESTION) + answer])
+    answer = model.tokenizer("Yes.", add_special_tokens=False).input_ids
+    # A question naming a voxel, so the position grounding is on the path too.
+    question = prompts.STATUS_QUESTION.format(pos=prompts.format_position(120, 87, 5))
+    text_ids = torch.tensor([model.question_ids(question) + answer])
 
     out = net(batch, text_ids)
     generator = torch.Generator().manual_seed(0)
@@ -244,3 +246,30 @@ def test_gradients_reach_every_trainable_part(model, scenes):
     assert any(name.startswith("encoder.lidar.") for name in trainable)
     missing = sorted(name for name, p in trainable.items() if p.grad is None or not p.grad.abs().sum() > 0)
     assert set(missing) == NO_GRAD_EXPECTED, f"no gradient reaches: {missing}"
+
+
+def test_written_positions_get_the_grounding_of_their_voxel(model):
+    def embeddings(position: tuple[int, int, int]) -> torch.Tensor:
+        question = prompts.STATUS_QUESTION.format(pos=prompts.format_position(*position))
+        return model.text_embeddings(torch.tensor([model.question_ids(question)]))[0]
+
+    plain = model.llm.embed_tokens(torch.tensor([model.question_ids(prompts.ACTION_QUESTION)]))[0]
+    assert torch.equal(model.text_embeddings(torch.tensor([model.question_ids(prompts.ACTION_QUESTION)]))[0], plain)
+    a, b = embeddings((123, 45, 6)), embeddings((150, 45, 6))
+    close = model.question_ids(prompts.STATUS_QUESTION.format(pos=prompts.format_position(123, 45, 6))).index(
+        model.occ_close_id)
+    changed = (a - b).abs().sum(-1).nonzero().flatten().tolist()
+    # The numbers' own tokens differ, and the closing tag carries the place: nothing else moves.
+    assert close in changed and all(i < close for i in changed if i != close)
+    assert torch.allclose(embeddings((200, 45, 6))[close], model.llm.embed_tokens(torch.tensor(model.occ_close_id)))
+
+
+def test_occupancy_never_fills_the_ego_car(model, prefix):
+    from drivepi.model.heads import ego_clearance
+
+    labels, _ = model.dense_heads(prefix)
+    region = labels[(slice(None), *ego_clearance(GRID_SHAPE))]
+    assert region.numel() == 10 * 4 * 5 and (region == FREE_LABEL).all()
+    x, y, z = ego_clearance(GRID_SHAPE)
+    # The road voxel under the car (z index 2, −0.2…0.2 m) stays; the LiDAR's voxel (1.84 m → 7) is cleared.
+    assert (z.start, z.stop) == (3, 8) and x.start <= 100 < x.stop and y.start <= 100 < y.stop
