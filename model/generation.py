@@ -32,6 +32,8 @@ class SamplingParams:
     top_p: float = 1.0
     seed: int | None = None
     stop: tuple[str, ...] = ()
+    # As vLLM's: generate all max_new_tokens even past the end-of-answer token (benchmarks, load tests).
+    ignore_eos: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.max_new_tokens <= 4096:
@@ -95,7 +97,7 @@ class SequenceText:
         self._stream = DecodeStream(skip_special_tokens=True)
 
     def add(self, token: int) -> str:
-        if token in self.stop_token_ids:
+        if token in self.stop_token_ids and not self.params.ignore_eos:
             self.finish_reason = FINISH_EOS
             return ""
         self.token_ids.append(token)

@@ -34,7 +34,7 @@ class ServiceMetrics(EngineObserver):
         self.running = Gauge("drivepi_running_sequences", "answers in the decode batch", registry=r)
         self.ttft = Histogram("drivepi_time_to_first_token_seconds", "time to first token", buckets=_SLOW, registry=r)
         self.itl = Histogram("drivepi_inter_token_latency_seconds", "time between tokens", buckets=_FAST, registry=r)
-        self.tokens = Counter("drivepi_generated_tokens", "tokens generated", registry=r)
+        self.tokens = Counter("drivepi_generated_tokens", "tokens sampled, each answer's end-of-answer token included", registry=r)
         self.cache_bytes = Gauge("drivepi_scene_cache_bytes", "bytes held by the scene cache", registry=r)
         self.cache_scenes = Gauge("drivepi_scene_cache_scenes", "scenes held by the scene cache", registry=r)
         self.cache_events = {

@@ -50,7 +50,8 @@ ERROR_RESPONSES = {
     status: {"description": description, "content": {"application/json": {"schema": ERROR_SCHEMA}}}
     for status, description in (
         (400, "malformed body"), (401, "missing or wrong API key"), (404, "unknown scene"),
-        (408, "body not received within the request deadline"), (413, "body too large"), (415, "wrong content type"), (422, "invalid scene or parameters"),
+        (408, "body not received within the request deadline"), (413, "body too large"),
+        (415, "wrong content type"), (422, "invalid scene or parameters"),
         (429, "overloaded (see Retry-After)"), (503, "not ready or draining"), (504, "deadline passed"),
     )
 }

@@ -31,10 +31,12 @@ class AnswerRequest(BaseModel):
     seed: int | None = Field(None, ge=0, lt=2**63, description="makes sampling reproducible")
     stop: list[str] = Field(default_factory=list, max_length=8, description="strings that end the answer")
     stream: bool = Field(False, description="stream tokens as server-sent events")
+    ignore_eos: bool = Field(False, description="generate all max_new_tokens, past the end of the answer (as vLLM's)")
 
     def sampling(self) -> SamplingParams:
         try:
-            return SamplingParams(self.max_new_tokens, self.temperature, self.top_p, self.seed, tuple(self.stop))
+            return SamplingParams(self.max_new_tokens, self.temperature, self.top_p, self.seed, tuple(self.stop),
+                                  self.ignore_eos)
         except ValueError as exc:
             raise ApiError(422, "invalid_parameter", str(exc)) from exc
 

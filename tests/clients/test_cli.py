@@ -117,9 +117,9 @@ def test_session_on_the_real_nuscenes_frame(server, http, tmp_path, capsys):
     occupied = int((labels != FREE_LABEL).sum())
     assert f"{occupied} of {labels.size} voxels occupied" in summary and f"wrote {grid}" in summary
 
-    drivepi(server, "plan", sid)
+    drivepi(server, "plan", sid, "--seed", "7")  # seeded: the same sample the JSON route draws
     rows = capsys.readouterr().out.strip().splitlines()[-6:]
-    want = http.get(f"/v1/scenes/{sid}/trajectory").json()["waypoints"]
+    want = http.get(f"/v1/scenes/{sid}/trajectory", params={"seed": 7}).json()["waypoints"]
     printed = [[float(v) for v in row.split()] for row in rows]  # t, x, y
     assert [row[0] for row in printed] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
     np.testing.assert_allclose([row[1:] for row in printed], want, atol=0.006)

@@ -341,7 +341,9 @@ def test_metrics_names_and_values_move(client):
     assert moved("drivepi_requests_total", endpoint="POST /v1/scenes/{sid}/answer", status="200") == 1
     assert moved("drivepi_requests_total", endpoint="GET /v1/scenes/{sid}", status="404") == 1
     assert moved("drivepi_request_duration_seconds_count", endpoint="GET /v1/scenes/{sid}/occupancy") == 1
-    assert moved("drivepi_generated_tokens_total") == answered["usage"]["completion_tokens"]
+    # The counter counts decode work: the sampled end-of-answer token too, which the answer's usage leaves out.
+    ended_on_eos = answered["finish_reason"] == "eos_token"
+    assert moved("drivepi_generated_tokens_total") == answered["usage"]["completion_tokens"] + ended_on_eos
     assert moved("drivepi_time_to_first_token_seconds_count") == 1
     assert moved("drivepi_inter_token_latency_seconds_count") == answered["usage"]["completion_tokens"] - 1
     assert moved("drivepi_queue_time_seconds_count", stage="prefill") == 1
@@ -363,7 +365,7 @@ def test_client_disconnect_cancels_the_stream(server, client, ready_scene):
     before = metrics(client)
     with server.client() as streaming:
         with streaming.stream("POST", f"/v1/scenes/{ready_scene}/answer",
-                              json={"question": QUESTION, "max_new_tokens": 1000, "stream": True}) as response:
+                              json={"question": QUESTION, "max_new_tokens": 1000, "stream": True, "ignore_eos": True}) as response:
             events = sse_events(response.iter_lines())
             tokens = [next(events), next(events)]
         # Leaving the block closes the connection after two tokens.
@@ -383,7 +385,8 @@ def test_client_disconnect_cancels_the_stream(server, client, ready_scene):
 def test_client_giving_up_on_a_json_answer_cancels_it(server, client, ready_scene):
     before = metrics(client)
     with server.client(timeout=1.0) as impatient, pytest.raises(httpx.ReadTimeout):
-        impatient.post(f"/v1/scenes/{ready_scene}/answer", json={"question": QUESTION, "max_new_tokens": 1000})
+        impatient.post(f"/v1/scenes/{ready_scene}/answer",
+                       json={"question": QUESTION, "max_new_tokens": 1000, "ignore_eos": True})
 
     def freed() -> bool:
         now = metrics(client)

@@ -144,7 +144,7 @@ def test_cancel_and_leaving_the_stream_free_their_slots(make_engine, engine_scen
     observer = observer_class()
     engine = make_engine(EngineConfig(max_running=2), observer)
     add_scenes(engine, engine_scenes)
-    endless = SamplingParams(max_new_tokens=1000)
+    endless = SamplingParams(max_new_tokens=1000, ignore_eos=True)
 
     async def main():
         await engine.prefix("scene-0")
@@ -193,7 +193,7 @@ def test_deadlines_free_their_slots(make_engine, engine_scenes, observer_class):
 
     async def main():
         await engine.prefix("scene-0")
-        stream = await engine.generate("scene-0", QUESTIONS[0], SamplingParams(max_new_tokens=1000),
+        stream = await engine.generate("scene-0", QUESTIONS[0], SamplingParams(max_new_tokens=1000, ignore_eos=True),
                                        deadline=time.monotonic() + 0.5)
         seen = 0
         with pytest.raises(DeadlineExceeded):

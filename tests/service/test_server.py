@@ -86,7 +86,8 @@ def test_overload_answers_429_with_retry_after(guarded, client, scene):
     url = f"/v1/scenes/{scene}/answer"
     with guarded.client(headers={"Authorization": f"Bearer {KEY}"}) as holder:
         # One long stream holds the only decode slot...
-        with holder.stream("POST", url, json={"question": QUESTION, "max_new_tokens": 1000, "stream": True}) as held:
+        with holder.stream("POST", url, json={"question": QUESTION, "max_new_tokens": 1000, "stream": True,
+                                              "ignore_eos": True}) as held:
             held_events = sse_events(held.iter_lines())  # kept: a dropped iterator would close the stream
             assert next(held_events)["index"] == 0
 
@@ -135,11 +136,12 @@ def test_deadline_passed_is_504_or_a_stream_error(hasty):
         sid = upload(client, lidar_scene(606))
         url = f"/v1/scenes/{sid}/answer"
         started = time.monotonic()
-        late = client.post(url, json={"question": QUESTION, "max_new_tokens": 1000})
+        late = client.post(url, json={"question": QUESTION, "max_new_tokens": 1000, "ignore_eos": True})
         assert error_of(late, 504)["type"] == "deadline_exceeded"
         assert time.monotonic() - started < DEADLINE_S + 10
         # Streamed, the status line is long gone: the error is the stream's last event.
-        with client.stream("POST", url, json={"question": QUESTION, "max_new_tokens": 1000, "stream": True}) as response:
+        with client.stream("POST", url, json={"question": QUESTION, "max_new_tokens": 1000, "stream": True,
+                                              "ignore_eos": True}) as response:
             assert response.status_code == 200
             events = list(sse_events(response.iter_lines()))
         assert events[-1]["error_type"] == "deadline_exceeded" and events[-1]["error"]
@@ -159,7 +161,7 @@ def test_sigterm_drains_in_flight_stream_then_exits_zero():
             def consume() -> None:
                 with server.client() as streaming, streaming.stream(
                         "POST", f"/v1/scenes/{sid}/answer",
-                        json={"question": QUESTION, "max_new_tokens": 40, "stream": True}) as response:
+                        json={"question": QUESTION, "max_new_tokens": 40, "stream": True, "ignore_eos": True}) as response:
                     for event in sse_events(response.iter_lines()):
                         events.append(event)
                         first_token.set()
