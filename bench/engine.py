@@ -179,7 +179,8 @@ def main() -> None:
         prefixes = {scene_id: model.encode(batch) for scene_id, batch in batches.items()}
         vision = {scene_id: model.scene_tokens(batch.to(model.device)) for scene_id, batch in batches.items()}
     work = jobs(list(scenes), args.requests)
-    params = SamplingParams(max_new_tokens=args.max_new_tokens)
+    # Fixed answer lengths (as vLLM's ignore_eos): the trained model ends most answers within a few tokens.
+    params = SamplingParams(max_new_tokens=args.max_new_tokens, ignore_eos=True)
     llm = transformers_llm(model)
     heads_scenes = {f"heads-{i}": world[i % len(world)] for i in range(args.heads_scenes)}
     engines = {
