@@ -111,7 +111,9 @@ class Engine:
         deadline = time.monotonic() + timeout
         while True:  # checked at least once, so a zero timeout still reports correctly
             with self._lock:
-                busy = self.scheduler.has_work(len(self.batch))
+                # What a step has taken out of the queues is in neither: a joiner between its queue and
+                # the batch would otherwise look idle, and the worker would stop under it.
+                busy = self.is_alive and (self.scheduler.has_work(len(self.batch)) or bool(self._taken))
             if not busy or time.monotonic() >= deadline:
                 break
             await asyncio.sleep(0.01)
@@ -276,6 +278,8 @@ class Engine:
             self._join(sequence)
         if len(self.batch):
             self._decode_step()
+        with self._lock:
+            self._taken = []
 
     def _run_prefill(self, items: list[PrefillItem]) -> None:
         started = time.monotonic()

@@ -91,7 +91,7 @@ def rejects_schema_violations(ctx, response, case) -> None:
     try:
         negative_data_rejection(ctx, response, case)
     except AcceptedNegativeData as failure:
-        if "Incorrect type" not in failure.message:
+        if "Incorrect type" not in failure.message and "violates `type`" not in failure.message:
             raise
 
 
@@ -109,8 +109,8 @@ def _aim_at_real_scene(case, real_scene: str) -> None:
 def _clamp_token_budget(case) -> None:
     """Long answers are test_api's business; here they would only make the fuzzing slow (and, on a busy
     machine, hit the deadline). An absent budget would mean the route's default of 64 tokens."""
-    if not isinstance(case.body, dict):
-        return
+    if not isinstance(case.body, dict) or (case.meta is not None and case.meta.generation.mode.is_negative):
+        return  # a negative case's budget may be the invalid part: leave it as generated
     if case.path.endswith("/answer"):
         case.body.setdefault("max_new_tokens", MAX_NEW_TOKENS)
     if case.path.endswith("/chat/completions") and "max_completion_tokens" not in case.body:

@@ -21,7 +21,7 @@ import pytest
 from conftest_server import MSGPACK, ServerProcess, lidar_scene, metric, metrics, upload, wait_for
 from reliability_support import QUESTION
 
-from drivepi.clients.wire import encode_scene
+from drivepi.clients.wire import encode_scene, scene_id
 
 pytestmark = pytest.mark.reliability
 
@@ -62,19 +62,13 @@ async def _one(client: httpx.AsyncClient, kind: str, sid: str, body: bytes) -> d
         response = await client.post(f"/v1/scenes/{sid}/answer", json={"question": QUESTION, "max_new_tokens": TOKENS})
     elif kind == "occupancy":
         uploaded = await client.post("/v1/scenes", content=body, headers=MSGPACK)  # a fresh scene: prefill + heads
-        assert uploaded.status_code == 201, uploaded.text  # uploads are not refused: decoding is the client's cost
-        response = await client.get(f"/v1/scenes/{_sid(body)}/occupancy")
+        assert uploaded.status_code == 201, uploaded.text  # uploads are not admission-controlled (see docs)
+        response = await client.get(f"/v1/scenes/{scene_id(body)}/occupancy")
     elif kind == "trajectory":
         response = await client.get(f"/v1/scenes/{sid}/trajectory", params={"samples": 4, "seed": 0})
     else:
         response = await client.post("/v1/scenes", content=body, headers=MSGPACK)
     return {"kind": kind, "response": response, "e2e": time.perf_counter() - started}
-
-
-def _sid(body: bytes) -> str:
-    import hashlib
-
-    return hashlib.sha256(body).hexdigest()
 
 
 def v1_requests(samples: dict, status: str | None = None) -> float:
@@ -115,6 +109,10 @@ def test_four_times_capacity_gets_answers_or_429s_and_nothing_is_lost(server):
             assert client.post(f"/v1/scenes/{sid}/answer", json={"question": QUESTION, "max_new_tokens": 1}).status_code == 200
     rng = np.random.default_rng(0)
 
+    def scrape() -> dict:
+        with server.client() as probe:
+            return metrics(probe)
+
     async def main():
         limits = httpx.Limits(max_connections=None, max_keepalive_connections=None)
         async with httpx.AsyncClient(base_url=server.url, timeout=HANG_GUARD_S, limits=limits) as client:
@@ -129,7 +127,7 @@ def test_four_times_capacity_gets_answers_or_429s_and_nothing_is_lost(server):
             await asyncio.gather(user(6), user(6))
             capacity = len(capacity_runs) / (time.perf_counter() - started)
             assert all(check_outcome(r) == "ok" for r in capacity_runs)
-            before = metrics_async_safe()
+            before = scrape()  # between the phases: nothing else is running
 
             # Overload: Poisson arrivals at four times that.
             kinds = rng.choice(["stream", "answer", "occupancy", "trajectory", "upload"], NUM_REQUESTS,
@@ -141,10 +139,6 @@ def test_four_times_capacity_gets_answers_or_429s_and_nothing_is_lost(server):
                 await asyncio.sleep(rng.exponential(1.0 / (OVERLOAD * capacity)))
             results = await asyncio.wait_for(asyncio.gather(*tasks), timeout=HANG_GUARD_S * 2)
             return capacity, capacity_runs, before, results
-
-    def metrics_async_safe():
-        with server.client() as probe:
-            return metrics(probe)
 
     capacity, capacity_runs, before, results = asyncio.run(main())
     assert len(results) == NUM_REQUESTS  # every request came back

@@ -171,3 +171,43 @@ def test_drain_lets_requests_between_stages_finish(app_runtime):
     assert done[1].json()["usage"]["completion_tokens"] >= 1
     assert decode_occupancy(done[2].content).labels.shape == GRID_SHAPE
     assert not engine.is_alive  # drained, then stopped
+
+
+def test_drain_waits_for_a_sequence_between_its_queue_and_the_batch(make_engine):
+    """The worker has taken a waiting answer out of the queue and is running its question forward; the
+    only running answer has just finished. Queues and batch are empty, yet that answer is in flight:
+    drain must wait for it (it used to stop the worker under it, and the stream never ended)."""
+    from drivepi.model.generation import SamplingParams
+    from drivepi.service.engine import EngineConfig
+
+    engine = make_engine(EngineConfig(max_running=1, max_batch_wait_ms=0))
+    engine.add_scene("drain-join", lidar_scene(990))
+    joining, release = threading.Event(), threading.Event()
+    start, calls = engine.runner.start, [0]
+
+    def held_second_join(sequence):
+        calls[0] += 1
+        if calls[0] == 2:
+            joining.set()
+            assert release.wait(60)
+        return start(sequence)
+
+    engine.runner.start = held_second_join
+
+    async def main():
+        await engine.prefix("drain-join")
+        first = await engine.generate("drain-join", QUESTION, SamplingParams(max_new_tokens=3))
+        second = await engine.generate("drain-join", QUESTION, SamplingParams(max_new_tokens=3))
+        await first.collect()
+        assert await asyncio.to_thread(joining.wait, 30)
+        draining = asyncio.ensure_future(engine.drain(timeout=60))
+        await asyncio.sleep(0.3)
+        stopped_early = draining.done()
+        release.set()
+        result = await asyncio.wait_for(second.collect(), timeout=30)
+        return stopped_early, result, await draining
+
+    stopped_early, result, drained = run(main())
+    assert not stopped_early
+    assert result.generated_tokens >= 1 and drained is True
+    assert not engine.is_alive
