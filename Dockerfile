@@ -56,12 +56,16 @@ RUN groupadd --system --gid 10001 drivepi \
     && useradd --system --uid 10001 --gid 10001 --no-create-home --shell /usr/sbin/nologin drivepi
 COPY --from=build /opt/venv /opt/venv
 # Listen on every interface inside the container; nothing is ever fetched from a model hub; the user
-# has no home, and the root filesystem may be read-only: caches go to /tmp.
+# has no home, and the root filesystem may be read-only: caches go to /tmp. The two MALLOC_ settings
+# hand freed multi-MB tensor buffers back to the kernel: with glibc's defaults RSS crept 6 % in a
+# 10-minute soak, with these it stays flat (docs/reliability.md).
 ENV DRIVEPI_HOST=0.0.0.0 \
     DRIVEPI_PORT=8000 \
     HF_HUB_OFFLINE=1 \
     HOME=/tmp \
-    HF_HOME=/tmp/huggingface
+    HF_HOME=/tmp/huggingface \
+    MALLOC_ARENA_MAX=2 \
+    MALLOC_MMAP_THRESHOLD_=65536
 USER 10001:10001
 WORKDIR /tmp
 EXPOSE 8000

@@ -177,7 +177,7 @@ def main() -> None:
     with torch.inference_mode():
         batches = {scene_id: preprocess([scene], model.config) for scene_id, scene in scenes.items()}
         prefixes = {scene_id: model.encode(batch) for scene_id, batch in batches.items()}
-        vision = {scene_id: model.scene_tokens(batch.to(model.device)) for scene_id, batch in batches.items()}
+        vision = {scene_id: model.scene_tokens(batch.to(model.device))[0] for scene_id, batch in batches.items()}
     work = jobs(list(scenes), args.requests)
     # Fixed answer lengths (as vLLM's ignore_eos): the trained model ends most answers within a few tokens.
     params = SamplingParams(max_new_tokens=args.max_new_tokens, ignore_eos=True)

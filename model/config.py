@@ -36,9 +36,9 @@ _LLM_PRESETS: dict[str, dict[str, Any]] = {
 
 # The vision side grows with the backbone, but stays a BEV encoder we train ourselves.
 _VISION_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(bev_channels=64, camera_channels=48, image_size=[96, 176]),
-    "qwen2.5-0.5b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704]),
-    "qwen2.5-3b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704]),
+    "tiny": dict(bev_channels=64, camera_channels=48, image_size=[96, 176], use_bev_skip=True),
+    "qwen2.5-0.5b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True),
+    "qwen2.5-3b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True),
 }
 
 PRESETS = tuple(_LLM_PRESETS)
@@ -92,6 +92,9 @@ class DrivePIConfig(PreTrainedConfig):
     use_ego_token: bool = True
     # Give a written <OCC>(i, j, k)</OCC> the place embedding of the vision token it names (PositionGrounding).
     use_position_grounding: bool = True
+    # The dense heads also read F_bev itself (a zero-initialised 1×1 conv added to F_out): a tiny LLM's
+    # 192-wide token cannot carry its 5×5×64 BEV patch, so without it occupancy is as blurry as the token.
+    use_bev_skip: bool = False
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50

@@ -32,7 +32,7 @@ from .encoder import BEVEncoder
 from .generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
 from .heads import ActionDiffusionHead, FlowHead, OccupancyHead
 from .preprocess import EGO_FEATURES, NO_COMMAND, SceneBatch, preprocess
-from .projector import BEVDecoder, PositionGrounding, SpatialProjector
+from .projector import BEVDecoder, BEVSkip, PositionGrounding, SpatialProjector
 from .tokenizer import load_tokenizer, stop_token_ids
 
 
@@ -41,7 +41,8 @@ class PrefixState:
     """What one prefix forward leaves behind for a batch of B scenes.
 
     ``keys``/``values`` hold the KV cache of the system + vision tokens per layer, [B, kv_heads, T, head_dim];
-    ``vision_hidden`` [B, N, C_l] is what the dense heads read. Ego status rides along for the planner.
+    ``vision_hidden`` [B, N, C_l] is what the dense heads read, with F_bev [B, C, X, Y] as ``bev`` when the
+    model's heads read the encoder's map too (``use_bev_skip``; else None). Ego status rides along for the planner.
     """
 
     keys: list[torch.Tensor]
@@ -50,6 +51,7 @@ class PrefixState:
     ego: torch.Tensor
     ego_mask: torch.Tensor
     command: torch.Tensor
+    bev: torch.Tensor | None = None
 
     @property
     def length(self) -> int:
@@ -61,8 +63,8 @@ class PrefixState:
 
     @property
     def nbytes(self) -> int:
-        tensors = [*self.keys, *self.values, self.vision_hidden, self.ego, self.ego_mask, self.command]
-        return sum(t.numel() * t.element_size() for t in tensors)
+        tensors = [*self.keys, *self.values, self.vision_hidden, self.ego, self.ego_mask, self.command, self.bev]
+        return sum(t.numel() * t.element_size() for t in tensors if t is not None)
 
     def select(self, index: int) -> PrefixState:
         """Scene ``index`` alone, in its own storage (so the batch's tensors can be freed)."""
@@ -70,7 +72,8 @@ class PrefixState:
             return t[index : index + 1].clone()
 
         return PrefixState([take(k) for k in self.keys], [take(v) for v in self.values], take(self.vision_hidden),
-                           take(self.ego), take(self.ego_mask), take(self.command))
+                           take(self.ego), take(self.ego_mask), take(self.command),
+                           None if self.bev is None else take(self.bev))
 
     @staticmethod
     def concat(states: Sequence[PrefixState]) -> PrefixState:
@@ -80,6 +83,7 @@ class PrefixState:
             [torch.cat([s.keys[i] for s in states]) for i in layers],
             [torch.cat([s.values[i] for s in states]) for i in layers],
             *(torch.cat([getattr(s, name) for s in states]) for name in ("vision_hidden", "ego", "ego_mask", "command")),
+            None if states[0].bev is None else torch.cat([s.bev for s in states]),
         )
 
     def cache(self) -> DynamicCache:
@@ -156,12 +160,16 @@ class DrivePI(PreTrainedModel):
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
-        if isinstance(module, nn.Conv2d):
+        if isinstance(module, BEVSkip):
+            init.zeros_(module.weight)
+            init.zeros_(module.bias)
+        elif isinstance(module, nn.Conv2d):
             init.kaiming_normal_(module.weight, nonlinearity="relu")
         elif isinstance(module, SpatialProjector):
             init.normal_(module.within_patch, std=0.02)
         elif isinstance(module, DrivePI) and module.layer_weights is not None:
             init.zeros_(module.layer_weights)
+
 
     # ------------------------------------------------------------------------------------------ tokens
 
@@ -207,12 +215,13 @@ class DrivePI(PreTrainedModel):
 
     # ------------------------------------------------------------------------------------------ forward
 
-    def scene_tokens(self, batch: SceneBatch) -> torch.Tensor:
-        """Scenes → vision tokens [B, N, C_l], then the ego token if the model has one."""
-        vision = self.projector(self.encoder(batch))
-        if self.ego_embed is None:
-            return vision
-        return torch.cat([vision, self.ego_embed(batch.ego, batch.ego_mask, batch.command)], dim=1)
+    def scene_tokens(self, batch: SceneBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Scenes → (vision tokens [B, N, C_l], then the ego token if the model has one; F_bev [B, C, X, Y])."""
+        bev = self.encoder(batch)
+        vision = self.projector(bev)
+        if self.ego_embed is not None:
+            vision = torch.cat([vision, self.ego_embed(batch.ego, batch.ego_mask, batch.command)], dim=1)
+        return vision, bev
 
     def prefix_embeddings(self, scene: torch.Tensor) -> torch.Tensor:
         """[system tokens][scene tokens] embeddings [B, T, C_l]."""
@@ -233,7 +242,8 @@ class DrivePI(PreTrainedModel):
     def encode(self, batch: SceneBatch) -> PrefixState:
         """One prefix forward for a batch of scenes (all prefixes have the same length)."""
         batch = batch.to(self.device)
-        embeds = self.prefix_embeddings(self.scene_tokens(batch))
+        tokens, bev = self.scene_tokens(batch)
+        embeds = self.prefix_embeddings(tokens)
         cache = DynamicCache(config=self.config.text_config)
         out = self.llm(inputs_embeds=embeds, cache=cache, use_cache=True,
                        output_hidden_states=self.layer_weights is not None)
@@ -242,6 +252,7 @@ class DrivePI(PreTrainedModel):
             values=[layer.values for layer in cache.layers],
             vision_hidden=self.head_features(out.last_hidden_state, out.hidden_states),
             ego=batch.ego, ego_mask=batch.ego_mask, command=batch.command,
+            bev=bev if self.bev_decoder.skip is not None else None,
         )
 
     def decode_tokens(self, input_ids: torch.Tensor, cache: DynamicCache, attention_mask: torch.Tensor | None = None,
@@ -257,7 +268,7 @@ class DrivePI(PreTrainedModel):
     @torch.no_grad()
     def dense_heads(self, prefix: PrefixState) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy labels [B, X, Y, Z] and flow [B, X, Y, Z, 2] from cached vision hidden states."""
-        features = self.bev_decoder(prefix.vision_hidden)  # (B, C, X, Y)
+        features = self.bev_decoder(prefix.vision_hidden, prefix.bev)  # (B, C, X, Y)
         labels = self.heads["occupancy"].decode(self.heads["occupancy"](features))
         return labels, self.heads["flow"].decode(self.heads["flow"](features), labels, FREE_LABEL)
 
@@ -269,7 +280,7 @@ class DrivePI(PreTrainedModel):
         not depend on what the scene was batched with (one generator's stream would: torch draws the
         same seed's normals differently for 12 and for 36 numbers).
         """
-        features = self.bev_decoder(prefix.vision_hidden)
+        features = self.bev_decoder(prefix.vision_hidden, prefix.bev)
         noise = None
         if seed is not None:
             noise = torch.stack([
@@ -316,11 +327,12 @@ class DrivePI(PreTrainedModel):
         Returns ``lm_logits`` [B, L, V] for the text positions (None without text), ``occupancy``
         logits, ``flow``, ``features`` (F_out, for the action head's loss).
         """
-        embeds = self.prefix_embeddings(self.scene_tokens(batch))
+        tokens, bev = self.scene_tokens(batch)
+        embeds = self.prefix_embeddings(tokens)
         if text_ids is not None:
             embeds = torch.cat([embeds, self.text_embeddings(text_ids)], dim=1)
         out = self.llm(inputs_embeds=embeds, use_cache=False, output_hidden_states=self.layer_weights is not None)
-        features = self.bev_decoder(self.head_features(out.last_hidden_state, out.hidden_states))
+        features = self.bev_decoder(self.head_features(out.last_hidden_state, out.hidden_states), bev)
         lm_logits = None
         if text_ids is not None:
             # The last prefix position predicts the first text token, so keep it.

@@ -73,16 +73,34 @@ class SpatialProjector(nn.Module):
         return tokens + position.to(tokens)
 
 
+class BEVSkip(nn.Conv2d):
+    """The 1×1 conv that adds F_bev to F_out; its own class so weight init can start it at zero."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__(channels, channels, 1)
+
+
 class BEVDecoder(nn.Module):
-    """Hidden states at the vision positions → F_out [B, C, X, Y] (Linear C_l → K²·C, un-patchify)."""
+    """Hidden states at the vision positions → F_out [B, C, X, Y] (Linear C_l → K²·C, un-patchify).
+
+    With ``use_bev_skip``, F_bev joins through a 1×1 conv (U-Net style): the LLM's tokens say what the
+    scene means, the encoder's map keeps where its edges are. The conv starts at zero, so a checkpoint
+    trained without the skip loads with the skip on and predicts exactly what it did before.
+    """
 
     def __init__(self, config: DrivePIConfig) -> None:
         super().__init__()
         self.patch, self.side = config.patch_size, config.bev_size
         self.expand = nn.Linear(config.text_config.hidden_size, config.patch_size ** 2 * config.bev_channels)
+        self.skip = BEVSkip(config.bev_channels) if config.use_bev_skip else None
 
-    def forward(self, vision_hidden: torch.Tensor) -> torch.Tensor:
-        return unpatchify(self.expand(vision_hidden), self.patch, self.side)
+    def forward(self, vision_hidden: torch.Tensor, bev: torch.Tensor | None = None) -> torch.Tensor:
+        features = unpatchify(self.expand(vision_hidden), self.patch, self.side)
+        if self.skip is None:
+            return features
+        if bev is None:
+            raise ValueError("this model's heads read F_bev too (use_bev_skip); pass the encoder's map")
+        return features + self.skip(bev.to(features.dtype))
 
 
 class PositionGrounding(nn.Module):

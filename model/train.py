@@ -155,14 +155,15 @@ def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], 
                   rng: np.random.Generator) -> dict[str, torch.Tensor]:
     """Loss terms of one batch: one prefix forward, the dense heads, and K answers per scene."""
     batch = SceneBatch.collate([s.batch for s in samples])
-    embeds = model.prefix_embeddings(model.scene_tokens(batch))
+    tokens, bev = model.scene_tokens(batch)
+    embeds = model.prefix_embeddings(tokens)
     text_tasks = tasks - {"dense"}
     cache = DynamicCache(config=model.config.text_config) if text_tasks else None
     out = model.llm(inputs_embeds=embeds, cache=cache, use_cache=cache is not None,
                     output_hidden_states=model.layer_weights is not None)
     terms: dict[str, torch.Tensor] = {}
     if "dense" in tasks:
-        features = model.bev_decoder(model.head_features(out.last_hidden_state, out.hidden_states))
+        features = model.bev_decoder(model.head_features(out.last_hidden_state, out.hidden_states), bev)
         labels = torch.stack([s.labels for s in samples]).long()
         occupancy = model.heads["occupancy"].loss(model.heads["occupancy"](features), labels)
         terms.update({f"occ/{k}": v for k, v in occupancy.items() if k != "occ"})
@@ -245,6 +246,7 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / "train_config.json").write_text(json.dumps(asdict(config), indent=2))
         start = self.state["step"]
+        self._forget_steps_after(start)
         stream = WorldStream(model.config, config.seed, start * config.batch_size, QAConfig())
         loader = DataLoader(stream, batch_size=config.batch_size, collate_fn=collate, num_workers=config.loader_workers,
                             prefetch_factor=2 if config.loader_workers else None, persistent_workers=False)
@@ -265,6 +267,9 @@ class Trainer:
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(stage_step, stage_length, config.lr[stage], config.warmup_steps)
             rng = np.random.default_rng([config.seed, step])
+            # The action head draws its diffusion timesteps and noise from torch's global RNG: seed it per
+            # step too, or a resumed run would not repeat the uninterrupted one.
+            torch.manual_seed(int(rng.integers(1 << 62)))
             started = time.perf_counter()
             terms = training_step(model, samples, STAGE_TASKS[stage], config.questions_per_scene, rng)
             loss = total_loss(terms)
@@ -284,6 +289,15 @@ class Trainer:
         plot_losses(self.log_path, self.out_dir / "loss.png")
         model.eval()
         return model
+
+    def _forget_steps_after(self, step: int) -> None:
+        """Drop log records past the checkpoint: a killed run logged steps it will now train again."""
+        if not self.log_path.is_file():
+            return
+        lines = [line for line in self.log_path.read_text().splitlines() if line.strip()]
+        kept = [line for line in lines if json.loads(line)["step"] <= step]
+        if len(kept) != len(lines):
+            self.log_path.write_text("".join(line + "\n" for line in kept))
 
     def save(self, step: int, optimizer: torch.optim.Optimizer) -> None:
         """Model, optimizer state (safetensors, never pickle) and position, written then swapped in."""

@@ -142,3 +142,19 @@ def test_init_from_qwen_cli(tmp_path, scenes, capsys, tie):
 
     prediction = model.predict(scenes[:1], [QUESTION], max_new_tokens=3)[0]
     assert prediction.occupancy.shape == (200, 200, 16) and isinstance(prediction.answer, str)
+
+
+def test_checkpoint_without_the_bev_skip_loads_with_it_unchanged(scenes, tmp_path):
+    """use_bev_skip starts at zero: a checkpoint trained without it, loaded with it on, predicts the same."""
+    config = DrivePIConfig.from_preset("tiny", use_bev_skip=False)
+    without = DrivePI(config)
+    without.attach_tokenizer(load_tokenizer(DEFAULT_DIR))
+    without.save_pretrained(tmp_path)
+    assert not any(k.startswith("bev_decoder.skip") for k in load_file(tmp_path / "model.safetensors"))
+    config_path = tmp_path / "config.json"
+    config_path.write_text(config_path.read_text().replace('"use_bev_skip": false', '"use_bev_skip": true'))
+    with_skip = load_model(tmp_path)
+    assert with_skip.bev_decoder.skip is not None and not with_skip.bev_decoder.skip.weight.any()
+    before, after = without.eval().predict(scenes[:1])[0], with_skip.predict(scenes[:1])[0]
+    assert (before.occupancy == after.occupancy).all() and (before.flow == after.flow).all()
+    assert (before.trajectory == after.trajectory).all()

@@ -99,6 +99,8 @@ def test_a_run_resumes_where_it_stopped_and_reproduces(tmp_path, small_checkpoin
                            questions_per_scene=2, checkpoint_every=1, loader_workers=0, warmup_steps=1)
 
     Trainer(config(tmp_path / "a", {"encoder": 1, "align": 1})).train()
+    with (tmp_path / "a" / "losses.jsonl").open("a") as log:  # a step logged, then killed before its checkpoint
+        log.write(json.dumps({"step": 3, "stage": "finetune", "loss": 99.0}) + "\n")
     resumed = Trainer(config(tmp_path / "a", {"encoder": 1, "align": 1, "finetune": 1}))
     assert resumed.state["step"] == 2
     resumed.train()
@@ -111,7 +113,7 @@ def test_a_run_resumes_where_it_stopped_and_reproduces(tmp_path, small_checkpoin
     a, b = records("a"), records("b")
     assert [r["step"] for r in a] == [1, 2, 3] and [r["stage"] for r in a] == ["encoder", "align", "finetune"]
     for x, y in zip(a, b):  # the same seed gives the same run, interrupted or not
-        assert x["loss"] == pytest.approx(y["loss"], rel=1e-4)
+        assert x["loss"] == pytest.approx(y["loss"], rel=1e-6)
     checkpoint = tmp_path / "a" / "checkpoint"
     assert load_model(checkpoint).config.trained
     assert (tmp_path / "a" / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
