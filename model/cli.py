@@ -35,6 +35,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--questions", type=int, default=12, help="QA pairs per scene and step")
     train.add_argument("--checkpoint-every", type=int, default=25, help="steps between checkpoints")
     train.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    train.add_argument("--device", default="cpu", help="where to train: cpu, cuda, cuda:1 (fp32)")
+    train.add_argument("--loader-workers", type=int, default=1, help="processes generating scenes (a GPU needs several)")
     train.set_defaults(func=run_train)
 
     evaluate = subparsers.add_parser("eval", help="the paper's tables on held-out world scenes")
@@ -44,6 +46,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--no-text", action="store_true", help="skip the QA answers (dense heads and planning only)")
     evaluate.add_argument("--json", default=None, metavar="PATH", help="also write the full report as JSON ('-': stdout)")
     evaluate.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    evaluate.add_argument("--device", default="cpu", help="where to run the model: cpu, cuda, …")
     evaluate.set_defaults(func=run_eval)
 
     from .world.files import add_world_arguments, run_world
@@ -107,7 +110,8 @@ def run_train(args: argparse.Namespace) -> None:
     try:
         config = TrainConfig(out_dir=args.out, init=args.init, seed=args.seed, steps=parse_steps(args.steps),
                              batch_size=args.batch_size, questions_per_scene=args.questions,
-                             checkpoint_every=args.checkpoint_every, threads=args.threads)
+                             checkpoint_every=args.checkpoint_every, threads=args.threads, device=args.device,
+                             loader_workers=args.loader_workers)
     except ValueError as error:
         raise SystemExit(str(error)) from None
     trainer = Trainer(config)
@@ -124,7 +128,7 @@ def run_eval(args: argparse.Namespace) -> None:
     from .evaluate import EvalConfig, evaluate, format_tables
 
     torch.set_num_threads(args.threads)
-    model = load_model(args.model) if args.model else load_default()
+    model = load_model(args.model, device=args.device) if args.model else load_default(device=args.device)
     report = evaluate(model, EvalConfig(num_scenes=args.scenes, seed=args.seed, text=not args.no_text), progress=True)
     if args.json == "-":
         print(json.dumps(report, indent=2))

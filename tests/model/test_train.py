@@ -167,3 +167,15 @@ def test_train_command_rejects_unknown_stages(tmp_path):
     result = subprocess.run([sys.executable, "-c", "from drivepi.service.cli import main; main()", "train", "--out", str(tmp_path),
                              "--steps", "warmup=3"], capture_output=True, text=True, timeout=120)
     assert result.returncode != 0 and "warmup" in result.stderr
+
+
+def test_train_command_trains_on_the_named_device(tmp_path, small_checkpoint):
+    command = [sys.executable, "-c", "from drivepi.service.cli import main; main()", "train", "--out", str(tmp_path / "run"),
+               "--init", str(small_checkpoint), "--steps", "encoder=1", "--batch-size", "1", "--loader-workers", "0"]
+    result = subprocess.run([*command, "--device", "cpu"], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert json.loads((tmp_path / "run" / "checkpoint" / "trainer_state.json").read_text()) == {"step": 1}
+    refusals = [("gpu0", "not a torch device")] + ([] if torch.cuda.is_available() else [("cuda", "no CUDA device")])
+    for device, reason in refusals:
+        refused = subprocess.run([*command, "--device", device], capture_output=True, text=True, timeout=120)
+        assert refused.returncode != 0 and f"device: '{device}'" in refused.stderr and reason in refused.stderr
