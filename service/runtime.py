@@ -47,7 +47,7 @@ class Runtime:
 
     @property
     def is_ready(self) -> bool:
-        return self.phase == READY and self.engine is not None and self.engine.is_alive
+        return self.phase == READY and self.engine is not None and self.engine.is_alive and not self.engine.stalled_for
 
     def load(self) -> None:
         """Load the model and start the engine (blocking: run it in a thread)."""
@@ -63,6 +63,7 @@ class Runtime:
         self.engine = Engine(model, EngineConfig(
             max_batch_size=s.max_batch_size, max_batch_wait_ms=s.max_batch_wait_ms, max_running=s.max_running,
             max_queue=s.max_queue, step_token_budget=s.step_token_budget, cache_bytes=s.scene_cache_bytes,
+            stall_timeout_s=s.stall_timeout_s,
         ), observer=self.metrics)
         self.engine.start()
 

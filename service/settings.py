@@ -42,6 +42,7 @@ class Settings(BaseSettings):
     max_question_chars: int = Field(4000, ge=1, description="longest question accepted")
     request_timeout_s: float = Field(60.0, gt=0, description="deadline of one request (504 after)")
     drain_timeout_s: float = Field(30.0, ge=0, description="grace period for in-flight requests on SIGTERM")
+    stall_timeout_s: float = Field(300.0, ge=0, description="/livez fails when one engine step runs longer (0: never)")
     api_key: SecretStr | None = Field(None, description="require 'Authorization: Bearer <key>' on /v1 routes")
     cors_origins: list[str] = Field(default_factory=list, description="origins allowed by CORS (off when empty)")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")

@@ -79,6 +79,7 @@ class Engine:
         self.fatal_error: BaseException | None = None
         self._inflight: dict[tuple[str, str], WorkItem] = {}  # shared prefill / dense heads work by key
         self._taken: list[WorkItem] = []  # what this step took from the queues (failed too if the loop dies)
+        self._step_started: float | None = None  # monotonic start of the step in progress, for the watchdog
         self._lock = threading.Lock()  # guards the scheduler's queues and _inflight
         self._wake = threading.Condition(self._lock)
         self._stopping = False
@@ -93,6 +94,14 @@ class Engine:
     @property
     def is_alive(self) -> bool:
         return self.healthy and self._thread is not None and self._thread.is_alive()
+
+    @property
+    def stalled_for(self) -> float:
+        """Seconds the step in progress has run past ``stall_timeout_s`` (0 when none has)."""
+        started, limit = self._step_started, self.config.stall_timeout_s
+        if started is None or not limit:
+            return 0.0
+        return max(0.0, time.monotonic() - started - limit)
 
     @property
     def is_draining(self) -> bool:
@@ -257,7 +266,7 @@ class Engine:
 
     def step(self) -> None:
         """One scheduling round: prefill batch, heads batch, joiners, one decode step."""
-        now = time.monotonic()
+        now = self._step_started = time.monotonic()
         with self._lock:
             prefills = self.scheduler.next_prefill(now)
             heads = self.scheduler.next_heads(now)
@@ -280,6 +289,7 @@ class Engine:
             self._decode_step()
         with self._lock:
             self._taken = []
+        self._step_started = None
 
     def _run_prefill(self, items: list[PrefillItem]) -> None:
         started = time.monotonic()

@@ -31,6 +31,7 @@ class EngineConfig:
     max_queue: int = 256  # waiting requests per queue before refusing
     step_token_budget: int = 512  # tokens per decode step: running sequences + joiners' questions
     cache_bytes: int = 1 << 30
+    stall_timeout_s: float = 300.0  # a step running longer than this means a hung worker (0: never)
 
     def __post_init__(self) -> None:
         for name in ("max_batch_size", "max_running", "max_queue", "step_token_budget", "cache_bytes"):
@@ -38,6 +39,8 @@ class EngineConfig:
                 raise ValueError(f"{name}: must be at least 1")
         if self.max_batch_wait_ms < 0:
             raise ValueError("max_batch_wait_ms: must be ≥ 0")
+        if self.stall_timeout_s < 0:
+            raise ValueError("stall_timeout_s: must be ≥ 0")
 
 
 class Scheduler:

@@ -15,10 +15,13 @@ router = APIRouter(tags=["system"])
 
 @router.get("/livez")
 async def livez(runtime: RuntimeDep) -> JSONResponse:
-    """Alive unless the engine worker has died (then an orchestrator should restart the process)."""
+    """Alive unless the engine worker has died or hung in one step past the stall timeout (then an
+    orchestrator should restart the process: a hung worker never reports its own death)."""
     engine = runtime.engine
     dead = runtime.phase == "failed" or (engine is not None and not engine.is_alive and runtime.phase != "draining")
-    return JSONResponse({"status": "dead" if dead else "alive", "phase": runtime.phase}, status_code=503 if dead else 200)
+    stalled = engine is not None and engine.stalled_for > 0
+    status = "dead" if dead else "stalled" if stalled else "alive"
+    return JSONResponse({"status": status, "phase": runtime.phase}, status_code=200 if status == "alive" else 503)
 
 
 @router.get("/readyz")

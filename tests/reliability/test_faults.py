@@ -225,3 +225,39 @@ def test_a_crashed_worker_turns_livez_and_readyz_to_503(app_runtime):
     assert refused.status_code == 503
     error = refused.json()["error"]
     assert error["type"] == "engine_dead" and "restart" in error["message"]
+
+
+def test_a_hung_worker_turns_livez_to_503_until_its_step_ends(app_runtime, model):
+    """A worker stuck in one step never reports its own death: the stall timeout makes /livez say so."""
+    app, runtime = app_runtime
+    runtime.engine.stop()
+    runtime.engine = Engine(model, EngineConfig(max_batch_wait_ms=0, stall_timeout_s=0.3), observer=runtime.metrics)
+    runtime.engine.start()
+    release = threading.Event()
+    prefill = runtime.engine.runner.prefill
+
+    def hung_prefill(items):
+        release.wait(30)  # a deadlocked kernel, a stuck device, …
+        return prefill(items)
+
+    runtime.engine.runner.prefill = hung_prefill
+    sid = "http-hang"
+    runtime.engine.add_scene(sid, lidar_scene(742))
+
+    async def main():
+        async with asgi_client(app) as client:
+            request = asyncio.create_task(client.get(f"/v1/scenes/{sid}/trajectory"))
+            await asyncio.sleep(0.1)
+            early = (await client.get("/livez")).status_code
+            await asyncio.sleep(0.6)
+            hung = await client.get("/livez")
+            hung_ready = (await client.get("/readyz")).status_code
+            release.set()
+            answered = await request
+            return early, hung, hung_ready, answered, (await client.get("/livez")).status_code
+
+    early, hung, hung_ready, answered, recovered = run(main())
+    assert early == 200  # within the timeout a long step is just a long step
+    assert hung.status_code == 503 and hung.json()["status"] == "stalled"
+    assert hung_ready == 503
+    assert answered.status_code == 200 and recovered == 200  # the step ended: alive again
