@@ -34,6 +34,7 @@ class Settings(BaseSettings):
     max_running: int = Field(32, ge=1, le=1024, description="concurrent answers in the decode batch")
     max_queue: int = Field(256, ge=1, description="waiting requests per queue before answering 429")
     step_token_budget: int = Field(512, ge=1, description="tokens per decode step (running + joining questions)")
+    max_concurrent_uploads: int = Field(8, ge=1, description="scene bodies decoded at once (429 above)")
     scene_cache_bytes: int = Field(1 << 30, ge=1 << 20, description="scene cache bound in bytes (LRU)")
     max_body_bytes: int = Field(64 << 20, ge=1024, description="largest request body accepted (413 above)")
     max_points: int = Field(1_500_000, ge=1, description="most LiDAR points in one scene")

@@ -63,6 +63,12 @@ async def register_scene(body: bytes, runtime, engine) -> tuple[str, bool]:
     if pending is not None:
         await asyncio.shield(pending)
         return sid, False
+    # Decoding and preprocessing run in the thread pool, outside the engine's queues: bound them here,
+    # or a flood of uploads keeps every core busy while answers wait.
+    limit = runtime.settings.max_concurrent_uploads
+    if len(runtime.registering) >= limit:
+        raise ApiError(429, "overloaded", f"{limit} scene uploads are being decoded; retry in a second",
+                       {"Retry-After": "1"})
     task = runtime.registering[sid] = asyncio.ensure_future(_add_scene(sid, body, runtime, engine))
 
     def forget(done: asyncio.Future) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
 import time
 from collections import Counter
 
@@ -19,9 +20,10 @@ import httpx
 import numpy as np
 import pytest
 from conftest_server import MSGPACK, ServerProcess, lidar_scene, metric, metrics, upload, wait_for
-from reliability_support import QUESTION
+from reliability_support import QUESTION, asgi_client, run
 
 from drivepi.clients.wire import encode_scene, scene_id
+from drivepi.service.routes import scenes
 
 pytestmark = pytest.mark.reliability
 
@@ -174,3 +176,36 @@ def test_four_times_capacity_gets_answers_or_429s_and_nothing_is_lost(server):
     print(f"\ncapacity {capacity:.2f} answers/s (unloaded e2e p50 {unloaded * 1000:.0f} ms); offered {OVERLOAD:g}x: "
           f"{dict(statuses)}; admitted answers e2e p50 {np.median(admitted) * 1000:.0f} ms, "
           f"max {max(admitted) * 1000:.0f} ms (bound {bound * 1000:.0f} ms)")
+
+
+def test_uploads_beyond_the_decode_bound_get_429_and_the_rest_complete(app_runtime, monkeypatch):
+    """Scene decoding runs outside the engine's queues; a flood of uploads is refused, not piled up."""
+    app, runtime = app_runtime
+    runtime.settings.max_concurrent_uploads = 2
+    release = threading.Event()
+    decode = scenes.decode_scene
+
+    def slow_decode(body, limits):
+        release.wait(30)
+        return decode(body, limits)
+
+    monkeypatch.setattr(scenes, "decode_scene", slow_decode)
+    bodies = [encode_scene(lidar_scene(900 + i)) for i in range(3)]
+
+    async def main():
+        async with asgi_client(app) as client:
+            held = [asyncio.create_task(client.post("/v1/scenes", content=b, headers=MSGPACK)) for b in bodies[:2]]
+            await asyncio.sleep(0.2)
+            refused = await client.post("/v1/scenes", content=bodies[2], headers=MSGPACK)
+            same = asyncio.create_task(client.post("/v1/scenes", content=bodies[0], headers=MSGPACK))  # joins, not refused
+            await asyncio.sleep(0.1)
+            release.set()
+            done = [await task for task in held] + [await same]
+            retried = await client.post("/v1/scenes", content=bodies[2], headers=MSGPACK)
+            return refused, done, retried
+
+    refused, done, retried = run(main())
+    assert refused.status_code == 429 and refused.headers["retry-after"] == "1"
+    assert refused.json()["error"]["type"] == "overloaded" and "uploads" in refused.json()["error"]["message"]
+    assert [r.status_code for r in done] == [201, 201, 200]
+    assert retried.status_code == 201 and retried.json()["scene_id"] == scene_id(bodies[2])
