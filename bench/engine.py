@@ -39,6 +39,7 @@ from transformers import Qwen2ForCausalLM
 
 from drivepi.clients.wire import Scene
 from drivepi.model import DrivePI, load_default
+from drivepi.model.drivepi import PrefixState
 from drivepi.model.generation import SamplingParams
 from drivepi.model.preprocess import preprocess
 from drivepi.model.world import generate_scene
@@ -99,12 +100,17 @@ def transformers_llm(model: DrivePI) -> Qwen2ForCausalLM:
 
 @torch.inference_mode()
 def transformers_throughput(model: DrivePI, llm: Qwen2ForCausalLM, vision: dict[str, torch.Tensor],
-                            work: list[tuple[str, str]], max_new_tokens: int,
+                            prefixes: dict[str, PrefixState], work: list[tuple[str, str]], max_new_tokens: int,
                             reference: dict) -> tuple[float, int, int]:
     """Sequential ``generate()`` on prefix + question embeddings: (seconds, tokens, answers equal to the reference)."""
     def run(scene_id: str, question: str, new_tokens: int) -> list[int]:
         question_ids = torch.tensor([model.question_ids(question)], device=model.device)
-        embeds = torch.cat([model.prefix_embeddings(vision[scene_id]), model.text_embeddings(question_ids)], dim=1)
+        prefix = prefixes[scene_id]
+
+        def features() -> torch.Tensor:  # F_out, for the feature grounding of a written position
+            return model.bev_decoder(prefix.vision_hidden, prefix.bev)
+
+        embeds = torch.cat([model.prefix_embeddings(vision[scene_id]), model.text_embeddings(question_ids, features)], dim=1)
         mask = torch.ones(embeds.shape[:2], dtype=torch.long, device=model.device)  # (1, T)
         out = llm.generate(inputs_embeds=embeds, attention_mask=mask, max_new_tokens=new_tokens,
                            do_sample=False, pad_token_id=0, eos_token_id=None)
@@ -202,7 +208,7 @@ def main() -> None:
             rates[name].append(tokens[name] / seconds)
         seconds, tokens["reference"], reference = reference_throughput(model, prefixes, work, params)
         rates["reference"].append(tokens["reference"] / seconds)
-        seconds, tokens["transformers"], hf_same = transformers_throughput(model, llm, vision, work,
+        seconds, tokens["transformers"], hf_same = transformers_throughput(model, llm, vision, prefixes, work,
                                                                            args.max_new_tokens, reference)
         rates["transformers"].append(tokens["transformers"] / seconds)
         for name in ("heads 8", "heads 1"):

@@ -73,7 +73,7 @@ def init_from_qwen(llm_dir: str | Path, out_dir: str | Path | None = None, seed:
     tokenizer = add_drivepi_tokens(load_tokenizer(llm_dir))
     if len(tokenizer) > text_config.vocab_size:
         text_config.vocab_size = len(tokenizer)
-    config = DrivePIConfig(text_config=text_config, preset=f"custom:{llm_dir.name}", **{"use_bev_skip": True, **vision})
+    config = DrivePIConfig(text_config=text_config, preset=f"custom:{llm_dir.name}", **{"use_bev_skip": True, "use_feature_grounding": True, **vision})
     model = build_model(config, tokenizer, seed)
 
     state = _qwen_state_dict(llm_dir)

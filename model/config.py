@@ -36,9 +36,12 @@ _LLM_PRESETS: dict[str, dict[str, Any]] = {
 
 # The vision side grows with the backbone, but stays a BEV encoder we train ourselves.
 _VISION_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(bev_channels=64, camera_channels=48, image_size=[96, 176], use_bev_skip=True),
-    "qwen2.5-0.5b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True),
-    "qwen2.5-3b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True),
+    "tiny": dict(bev_channels=64, camera_channels=48, image_size=[96, 176], use_bev_skip=True,
+                         use_feature_grounding=True),
+    "qwen2.5-0.5b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
+                         use_feature_grounding=True),
+    "qwen2.5-3b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
+                         use_feature_grounding=True),
 }
 
 PRESETS = tuple(_LLM_PRESETS)
@@ -95,6 +98,9 @@ class DrivePIConfig(PreTrainedConfig):
     # The dense heads also read F_bev itself (a zero-initialised 1×1 conv added to F_out): a tiny LLM's
     # 192-wide token cannot carry its 5×5×64 BEV patch, so without it occupancy is as blurry as the token.
     use_bev_skip: bool = False
+    # Also add to a written position's </OCC> the F_out features of its BEV cell (RoI-style, as GPT4RoI
+    # feeds region features), so the text head reads what the dense heads see there. Needs grounding on.
+    use_feature_grounding: bool = False
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50
@@ -113,6 +119,8 @@ class DrivePIConfig(PreTrainedConfig):
         self.tie_word_embeddings = bool(self.text_config.tie_word_embeddings)
         if self.bev_size % self.patch_size:
             raise ValueError(f"bev_size {self.bev_size} must be a multiple of patch_size {self.patch_size}")
+        if self.use_feature_grounding and not self.use_position_grounding:
+            raise ValueError("use_feature_grounding adds to the position grounding: turn use_position_grounding on")
         if self.occupancy_grid[0] % self.bev_size:
             raise ValueError(f"occupancy grid {self.occupancy_grid} must be a multiple of bev_size {self.bev_size}")
 

@@ -32,7 +32,7 @@ from .encoder import BEVEncoder
 from .generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
 from .heads import ActionDiffusionHead, FlowHead, OccupancyHead
 from .preprocess import EGO_FEATURES, NO_COMMAND, SceneBatch, preprocess
-from .projector import BEVDecoder, BEVSkip, PositionGrounding, SpatialProjector
+from .projector import BEVDecoder, BEVSkip, PositionGrounding, SpatialProjector, VoxelFeatureProjection
 from .tokenizer import load_tokenizer, stop_token_ids
 
 
@@ -160,7 +160,7 @@ class DrivePI(PreTrainedModel):
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
-        if isinstance(module, BEVSkip):
+        if isinstance(module, (BEVSkip, VoxelFeatureProjection)):
             init.zeros_(module.weight)
             init.zeros_(module.bias)
         elif isinstance(module, nn.Conv2d):
@@ -188,8 +188,13 @@ class DrivePI(PreTrainedModel):
         self.stop_ids = frozenset(stop_token_ids(tokenizer))
         self.occ_open_id, self.occ_close_id = tokenizer.convert_tokens_to_ids([prompts.OCC_OPEN, prompts.OCC_CLOSE])
 
-    def text_embeddings(self, input_ids: torch.Tensor) -> torch.Tensor:
-        """Token embeddings [B, L, C_l], each ``</OCC>`` closing a valid position plus that voxel's grounding."""
+    def text_embeddings(self, input_ids: torch.Tensor,
+                        scene_features: Callable[[], torch.Tensor] | None = None) -> torch.Tensor:
+        """Token embeddings [B, L, C_l], each ``</OCC>`` closing a valid position plus that voxel's grounding.
+
+        ``scene_features`` gives F_out [B, C, X, Y] of each row's scene, for feature grounding; it is only
+        called when a row has a position (decode steps almost never do, so they skip the BEV decoder).
+        """
         embeds = self.llm.embed_tokens(input_ids)
         if self.grounding is None:
             return embeds
@@ -207,7 +212,12 @@ class DrivePI(PreTrainedModel):
         if not found:
             return embeds
         rows, cols = torch.tensor(found, device=embeds.device).T
-        grounding = self.grounding(torch.tensor(places, device=embeds.device))
+        features = None
+        if self.grounding.features is not None:
+            if scene_features is None:
+                raise ValueError("this model grounds positions in the scene's features: pass scene_features")
+            features = scene_features()[rows]
+        grounding = self.grounding(torch.tensor(places, device=embeds.device), features)
         return embeds.index_put((rows, cols), embeds[rows, cols] + grounding)
 
     def question_ids(self, question: str) -> list[int]:
@@ -256,9 +266,13 @@ class DrivePI(PreTrainedModel):
         )
 
     def decode_tokens(self, input_ids: torch.Tensor, cache: DynamicCache, attention_mask: torch.Tensor | None = None,
-                      position_ids: torch.Tensor | None = None) -> torch.Tensor:
-        """Extend ``cache`` by ``input_ids`` [B, L]; next-token logits [B, V] of the last position."""
-        out = self.llm(inputs_embeds=self.text_embeddings(input_ids), cache=cache, use_cache=True,
+                      position_ids: torch.Tensor | None = None, prefix: PrefixState | None = None) -> torch.Tensor:
+        """Extend ``cache`` by ``input_ids`` [B, L]; next-token logits [B, V] of the last position.
+
+        ``prefix`` is the rows' scene state, for feature grounding of a written position (questions).
+        """
+        scene_features = None if prefix is None else lambda: self.bev_decoder(prefix.vision_hidden, prefix.bev)
+        out = self.llm(inputs_embeds=self.text_embeddings(input_ids, scene_features), cache=cache, use_cache=True,
                        attention_mask=attention_mask, position_ids=position_ids)
         logits = self.lm_head(out.last_hidden_state[:, -1])
         # Embedding rows past the tokenizer (padding to a round vocab size) are never valid tokens.
@@ -308,7 +322,7 @@ class DrivePI(PreTrainedModel):
         if prefix.length + len(question_ids) + params.max_new_tokens > limit:
             raise ValueError(f"question: too long ({len(question_ids)} tokens) for the {limit}-token context")
         cache = prefix.cache()
-        logits = self.decode_tokens(torch.tensor([question_ids], device=self.device), cache)
+        logits = self.decode_tokens(torch.tensor([question_ids], device=self.device), cache, prefix=prefix)
         text = SequenceText(self.tokenizer, params, self.stop_ids)
         sampler = TokenSampler(params)
         while True:
@@ -328,15 +342,16 @@ class DrivePI(PreTrainedModel):
         logits, ``flow``, ``features`` (F_out, for the action head's loss).
         """
         tokens, bev = self.scene_tokens(batch)
-        embeds = self.prefix_embeddings(tokens)
-        if text_ids is not None:
-            embeds = torch.cat([embeds, self.text_embeddings(text_ids)], dim=1)
-        out = self.llm(inputs_embeds=embeds, use_cache=False, output_hidden_states=self.layer_weights is not None)
+        # Prefix, then text over its cache: the text's feature grounding reads F_out, which the prefix makes.
+        cache = DynamicCache(config=self.config.text_config) if text_ids is not None else None
+        out = self.llm(inputs_embeds=self.prefix_embeddings(tokens), cache=cache, use_cache=cache is not None,
+                       output_hidden_states=self.layer_weights is not None)
         features = self.bev_decoder(self.head_features(out.last_hidden_state, out.hidden_states), bev)
         lm_logits = None
         if text_ids is not None:
+            text = self.llm(inputs_embeds=self.text_embeddings(text_ids, lambda: features), cache=cache, use_cache=True)
             # The last prefix position predicts the first text token, so keep it.
-            lm_logits = self.lm_head(out.last_hidden_state[:, self.prefix_ids.numel() - 1 :])
+            lm_logits = self.lm_head(torch.cat([out.last_hidden_state[:, -1:], text.last_hidden_state], dim=1))
         return {
             "lm_logits": lm_logits,
             "occupancy": self.heads["occupancy"](features),

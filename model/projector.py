@@ -103,6 +103,10 @@ class BEVDecoder(nn.Module):
         return features + self.skip(bev.to(features.dtype))
 
 
+class VoxelFeatureProjection(nn.Linear):
+    """F_out at a written voxel's BEV cell → the LLM width; its own class so weight init starts it at zero."""
+
+
 class PositionGrounding(nn.Module):
     """The place embedding of a written grid position ``<OCC>(i, j, k)</OCC>``, added to its ``</OCC>`` token.
 
@@ -110,6 +114,10 @@ class PositionGrounding(nn.Module):
     embeddings of where the voxel sits inside that patch and of its height. So a question's position and
     the token that sees it share a feature an attention head can match directly, instead of the model
     having to learn to read three multi-digit numbers and turn them into a place on the grid first.
+
+    With ``use_feature_grounding`` it also adds a projection of F_out at the voxel's BEV cell — what the
+    occupancy and flow heads decode there — so a question about a voxel carries that voxel's evidence,
+    as region-grounded LLMs insert a region's features at its token. The projection starts at zero.
     """
 
     def __init__(self, config: DrivePIConfig) -> None:
@@ -118,10 +126,18 @@ class PositionGrounding(nn.Module):
         self.width = config.text_config.hidden_size
         self.within_patch = nn.Embedding(self.voxels_per_patch**2, self.width)
         self.height = nn.Embedding(config.occupancy_grid[2], self.width)
+        self.upsample = config.upsample_factor  # voxels per BEV cell along x and y
+        self.features = VoxelFeatureProjection(config.bev_channels, self.width) if config.use_feature_grounding else None
 
-    def forward(self, voxels: torch.Tensor) -> torch.Tensor:
-        """Grid indices [N, 3] (long) → embeddings [N, C_l]."""
+    def forward(self, voxels: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
+        """Grid indices [N, 3] (long), and F_out [N, C, X, Y] of each one's scene → embeddings [N, C_l]."""
         p = self.voxels_per_patch
         i, j, k = voxels.unbind(dim=1)
         place = sincos_embedding(i // p, j // p, self.width).to(self.height.weight)
-        return place + self.within_patch((i % p) * p + j % p) + self.height(k)
+        grounding = place + self.within_patch((i % p) * p + j % p) + self.height(k)
+        if self.features is None:
+            return grounding
+        if features is None:
+            raise ValueError("this model grounds positions in the scene's features (use_feature_grounding); pass them")
+        cells = features[torch.arange(len(voxels), device=voxels.device), :, i // self.upsample, j // self.upsample]
+        return grounding + self.features(cells.to(grounding.dtype))

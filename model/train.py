@@ -170,8 +170,9 @@ def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], 
     out = model.llm(inputs_embeds=embeds, cache=cache, use_cache=cache is not None,
                     output_hidden_states=model.layer_weights is not None)
     terms: dict[str, torch.Tensor] = {}
-    if "dense" in tasks:
-        features = model.bev_decoder(model.head_features(out.last_hidden_state, out.hidden_states), bev)
+    vision = model.head_features(out.last_hidden_state, out.hidden_states)
+    features = model.bev_decoder(vision, bev) if "dense" in tasks else None
+    if features is not None:
         labels = torch.stack([s.labels for s in samples]).long().to(device)
         occupancy = model.heads["occupancy"].loss(model.heads["occupancy"](features), labels)
         terms.update({f"occ/{k}": v for k, v in occupancy.items() if k != "occ"})
@@ -188,7 +189,10 @@ def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], 
         labels = torch.cat([F.pad(t, (0, length - t.shape[1]), value=LM_IGNORE_INDEX) for _, t in encoded]).to(device)
         # Right padding needs no attention mask: pads come after every real token of their row.
         cache.batch_repeat_interleave(questions)
-        text = model.llm(inputs_embeds=model.text_embeddings(ids), cache=cache, use_cache=True)
+        def scene_features() -> torch.Tensor:  # F_out of each question's scene, for feature grounding
+            return (model.bev_decoder(vision, bev) if features is None else features).repeat_interleave(questions, dim=0)
+
+        text = model.llm(inputs_embeds=model.text_embeddings(ids, scene_features), cache=cache, use_cache=True)
         terms["lm"] = sequence_lm_loss(model.lm_head(text.last_hidden_state), labels)
     return terms
 

@@ -118,7 +118,7 @@ class ModelRunner:
         """The question's forward over a copy of its scene's prefix KV; logits [V] of its first token."""
         cache = sequence.prefix.cache()
         ids = torch.tensor([sequence.question_ids], device=self.model.device)
-        return cache, self.model.decode_tokens(ids, cache)[0]
+        return cache, self.model.decode_tokens(ids, cache, prefix=sequence.prefix)[0]
 
     @torch.inference_mode()
     def decode(self, batch: DecodeBatch) -> torch.Tensor:

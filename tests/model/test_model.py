@@ -8,11 +8,12 @@ import torch
 
 from drivepi.clients.wire import FREE_LABEL, GRID_SHAPE, Camera, Scene, WireError
 from drivepi.model import DrivePIConfig, Prediction, prompts
-from drivepi.model.checkpoint import build_model
+from drivepi.model.checkpoint import DEFAULT_DIR, build_model
 from drivepi.model.drivepi import PrefixState
 from drivepi.model.generation import SamplingParams
 from drivepi.model.losses import flow_loss, lm_loss, occupancy_loss
 from drivepi.model.preprocess import SceneBatch, preprocess
+from drivepi.model.tokenizer import load_tokenizer
 
 QUESTION = "What is the safe action of the ego car?"
 TOL = 1e-4
@@ -248,10 +249,13 @@ def test_gradients_reach_every_trainable_part(model, scenes):
     assert set(missing) == NO_GRAD_EXPECTED, f"no gradient reaches: {missing}"
 
 
-def test_written_positions_get_the_grounding_of_their_voxel(model):
+def test_written_positions_get_the_grounding_of_their_voxel(model, prefix):
+    def scene_features() -> torch.Tensor:
+        return model.bev_decoder(prefix.vision_hidden, prefix.bev)
+
     def embeddings(position: tuple[int, int, int]) -> torch.Tensor:
         question = prompts.STATUS_QUESTION.format(pos=prompts.format_position(*position))
-        return model.text_embeddings(torch.tensor([model.question_ids(question)]))[0]
+        return model.text_embeddings(torch.tensor([model.question_ids(question)]), scene_features)[0]
 
     plain = model.llm.embed_tokens(torch.tensor([model.question_ids(prompts.ACTION_QUESTION)]))[0]
     assert torch.equal(model.text_embeddings(torch.tensor([model.question_ids(prompts.ACTION_QUESTION)]))[0], plain)
@@ -273,3 +277,28 @@ def test_occupancy_never_fills_the_ego_car(model, prefix):
     x, y, z = ego_clearance(GRID_SHAPE)
     # The road voxel under the car (z index 2, −0.2…0.2 m) stays; the LiDAR's voxel (1.84 m → 7) is cleared.
     assert (z.start, z.stop) == (3, 8) and x.start <= 100 < x.stop and y.start <= 100 < y.stop
+
+
+def test_feature_grounding_adds_f_out_of_the_written_voxels_cell():
+    config = DrivePIConfig.from_preset("tiny")
+    assert config.use_feature_grounding and config.use_bev_skip
+    net = build_model(config, load_tokenizer(DEFAULT_DIR), seed=0).eval()
+    assert not net.grounding.features.weight.any()  # starts at zero: older checkpoints load unchanged
+    torch.nn.init.normal_(net.grounding.features.weight, std=0.1)
+    i, j, k = 123, 45, 6
+    ids = torch.tensor([net.question_ids(prompts.STATUS_QUESTION.format(pos=prompts.format_position(i, j, k)))])
+    close = ids[0].tolist().index(net.occ_close_id)
+    empty = torch.zeros(1, config.bev_channels, config.bev_size, config.bev_size)
+    with torch.no_grad():
+        base = net.text_embeddings(ids, lambda: empty)
+        elsewhere, here = empty.clone(), empty.clone()
+        elsewhere[0, :, 10, 10] = 1.0
+        here[0, :, i // 2, j // 2] = 1.0  # two voxels per BEV cell along x and y
+        assert torch.equal(net.text_embeddings(ids, lambda: elsewhere), base)
+        moved = net.text_embeddings(ids, lambda: here) - base
+    assert torch.allclose(moved[0, close], net.grounding.features.weight.sum(dim=1), atol=1e-5)
+    assert not moved[0, :close].any() and not moved[0, close + 1 :].any()
+    with pytest.raises(ValueError, match="scene_features"):
+        net.text_embeddings(ids)
+    # A question without a position never asks for the features (so decode steps skip the BEV decoder).
+    net.text_embeddings(torch.tensor([net.question_ids(QUESTION)]))
