@@ -394,7 +394,7 @@ def test_a_failing_batch_fails_only_its_requests(make_engine, engine_scenes, ref
             await engine.prefix("scene-0")
         await engine.prefix("scene-0")  # a fresh batch: the failure is not cached
         # Three fill the slots and fail together in one decode step; the fourth, still queued, is unaffected.
-        streams = [await engine.generate("scene-0", question, SamplingParams(max_new_tokens=40))
+        streams = [await engine.generate("scene-0", question, SamplingParams(max_new_tokens=40, ignore_eos=True))
                    for question in QUESTIONS[:3]]
         streams.append(await engine.generate("scene-0", QUESTIONS[3], short))
         answers = await asyncio.gather(*(stream.collect() for stream in streams), return_exceptions=True)
