@@ -45,9 +45,13 @@ from .world import WorldConfig, generate_scene
 from .world.dataengine import QAConfig, generate_qa, trajectory_steps
 from .world.files import scene_seed
 
-STAGES = ("encoder", "align", "finetune")
-STAGE_TASKS = {"encoder": frozenset({"dense"}), "align": frozenset({"caption"}),
-               "finetune": frozenset({"dense", "status", "class", "action", "trajectory", "caption"})}
+STAGES = ("encoder", "align", "finetune", "text")
+ALL_TASKS = frozenset({"dense", "status", "class", "action", "trajectory", "caption"})
+STAGE_TASKS = {"encoder": frozenset({"dense"}), "align": frozenset({"caption"}), "finetune": ALL_TASKS, "text": ALL_TASKS}
+# Stages whose dense losses stop at the LLM's output: its layers learn from the text alone (the heads,
+# BEV decoder and skip still learn). Measured on the tiny model, the dense terms' gradients are 6× the
+# text's (norms 5.6 occ, 5.4 flow, 0.9 lm), so in `finetune` the text's conditional signal drowns.
+TEXT_ONLY_LLM = frozenset({"text"})
 
 
 @dataclass
@@ -59,7 +63,7 @@ class TrainConfig:
     seed: int = 0
     steps: dict[str, int] = field(default_factory=lambda: {"encoder": 300, "align": 30, "finetune": 470})
     batch_size: int = 2
-    lr: dict[str, float] = field(default_factory=lambda: {"encoder": 2e-3, "align": 1e-3, "finetune": 1e-3})
+    lr: dict[str, float] = field(default_factory=lambda: {"encoder": 2e-3, "align": 1e-3, "finetune": 1e-3, "text": 1e-3})
     warmup_steps: int = 20
     weight_decay: float = 0.01
     grad_clip: float = 1.0
@@ -159,8 +163,11 @@ def sequence_lm_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor
 
 
 def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], questions: int,
-                  rng: np.random.Generator) -> dict[str, torch.Tensor]:
-    """Loss terms of one batch: one prefix forward, the dense heads, and K answers per scene."""
+                  rng: np.random.Generator, dense_through_llm: bool = True) -> dict[str, torch.Tensor]:
+    """Loss terms of one batch: one prefix forward, the dense heads, and K answers per scene.
+
+    ``dense_through_llm=False`` stops the dense losses' gradients at the LLM's vision hidden states.
+    """
     device = model.device
     batch = SceneBatch.collate([s.batch for s in samples]).to(device)
     tokens, bev = model.scene_tokens(batch)
@@ -171,7 +178,7 @@ def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], 
                     output_hidden_states=model.layer_weights is not None)
     terms: dict[str, torch.Tensor] = {}
     vision = model.head_features(out.last_hidden_state, out.hidden_states)
-    features = model.bev_decoder(vision, bev) if "dense" in tasks else None
+    features = model.bev_decoder(vision if dense_through_llm else vision.detach(), bev) if "dense" in tasks else None
     if features is not None:
         labels = torch.stack([s.labels for s in samples]).long().to(device)
         occupancy = model.heads["occupancy"].loss(model.heads["occupancy"](features), labels)
@@ -190,7 +197,8 @@ def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], 
         # Right padding needs no attention mask: pads come after every real token of their row.
         cache.batch_repeat_interleave(questions)
         def scene_features() -> torch.Tensor:  # F_out of each question's scene, for feature grounding
-            return (model.bev_decoder(vision, bev) if features is None else features).repeat_interleave(questions, dim=0)
+            grounded = model.bev_decoder(vision, bev) if features is None or not dense_through_llm else features
+            return grounded.repeat_interleave(questions, dim=0)
 
         text = model.llm(inputs_embeds=model.text_embeddings(ids, scene_features), cache=cache, use_cache=True)
         terms["lm"] = sequence_lm_loss(model.lm_head(text.last_hidden_state), labels)
@@ -285,7 +293,8 @@ class Trainer:
             # step too, or a resumed run would not repeat the uninterrupted one.
             torch.manual_seed(int(rng.integers(1 << 62)))
             started = time.perf_counter()
-            terms = training_step(model, samples, STAGE_TASKS[stage], config.questions_per_scene, rng)
+            terms = training_step(model, samples, STAGE_TASKS[stage], config.questions_per_scene, rng,
+                                  dense_through_llm=stage not in TEXT_ONLY_LLM)
             loss = total_loss(terms)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -387,7 +396,7 @@ def plot_losses(log_path: Path, out_path: Path) -> None:
         values = np.array([r.get(term, np.nan) for r in records], dtype=float)
         if np.isfinite(values).any():
             ax.plot(steps, _smooth(values), label=term)
-    for stage, colour in zip(STAGES, ("#eef", "#efe", "#fee")):
+    for stage, colour in zip(STAGES, ("#eef", "#efe", "#fee", "#ffe")):
         at = steps[[r["stage"] == stage for r in records]]
         if len(at):
             ax.axvspan(at.min() - 1, at.max(), color=colour, zorder=0)

@@ -25,6 +25,7 @@ from drivepi.model.preprocess import preprocess
 from drivepi.model.tokenizer import load_tokenizer
 from drivepi.model.train import (
     STAGE_TASKS,
+    TEXT_ONLY_LLM,
     TrainConfig,
     Trainer,
     WorldStream,
@@ -77,11 +78,12 @@ def test_repeated_steps_on_one_batch_lower_every_loss(small_checkpoint, samples)
     assert history[-1]["flow"] < history[0]["flow"]
 
 
-@pytest.mark.parametrize("stage", ["encoder", "align", "finetune"])
+@pytest.mark.parametrize("stage", ["encoder", "align", "finetune", "text"])
 def test_stages_train_what_the_paper_says(small_checkpoint, samples, stage):
     model = load_model(small_checkpoint).train()
     trainable_parameters(model, stage)
-    total_loss(training_step(model, samples[:1], STAGE_TASKS[stage], 2, np.random.default_rng(0))).backward()
+    total_loss(training_step(model, samples[:1], STAGE_TASKS[stage], 2, np.random.default_rng(0),
+                             dense_through_llm=stage not in TEXT_ONLY_LLM)).backward()
 
     def has_grad(module: torch.nn.Module) -> bool:
         return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
@@ -90,7 +92,20 @@ def test_stages_train_what_the_paper_says(small_checkpoint, samples, stage):
     assert has_grad(model.encoder) == (stage == "encoder")
     assert has_grad(model.llm.layers) == (stage != "align")
     assert has_grad(model.heads) == (stage != "align")
-    assert has_grad(model.lm_head) == (stage == "finetune")  # tied to the embeddings
+    assert has_grad(model.lm_head) == (stage in ("finetune", "text"))  # tied to the embeddings
+
+
+def test_the_text_stage_keeps_the_dense_losses_out_of_the_llm(small_checkpoint, samples):
+    model = load_model(small_checkpoint).train()
+    trainable_parameters(model, "text")
+    terms = training_step(model, samples[:1], STAGE_TASKS["text"], 2, np.random.default_rng(0), dense_through_llm=False)
+    (terms["occ"] + terms["flow"] + terms["action"]).backward(retain_graph=True)
+    layers = list(model.llm.layers.parameters())
+    assert all(p.grad is None or not p.grad.any() for p in layers)  # the dense terms stop at the LLM
+    assert any(p.grad is not None and p.grad.any() for p in model.heads.parameters())  # the heads still learn
+    model.zero_grad()
+    terms["lm"].backward()
+    assert any(p.grad is not None and p.grad.any() for p in layers)
 
 
 def test_a_run_resumes_where_it_stopped_and_reproduces(tmp_path, small_checkpoint):
