@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import torch
 from safetensors.torch import load_file
@@ -31,12 +32,24 @@ def build_model(config: DrivePIConfig, tokenizer: PreTrainedTokenizerBase, seed:
     return model.eval()
 
 
-def load_model(path: str | Path, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> DrivePI:
-    """Load a checkpoint directory onto ``device`` in ``dtype``."""
+def load_model(path: str | Path, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
+               **config_overrides: Any) -> DrivePI:
+    """Load a checkpoint directory onto ``device`` in ``dtype``.
+
+    ``config_overrides`` change config fields first, e.g. ``use_feature_grounding=True`` to add a part
+    the checkpoint predates (such parts start at zero, so the loaded model predicts what it did).
+    """
     path = Path(path)
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"{path} is not a DrivePI checkpoint (no config.json)")
-    return DrivePI.from_pretrained(path, dtype=dtype).to(device)
+    if not config_overrides:
+        return DrivePI.from_pretrained(path, dtype=dtype).to(device)
+    config = DrivePIConfig.from_pretrained(path)
+    for name, value in config_overrides.items():
+        if not hasattr(config, name):
+            raise ValueError(f"{name}: not a DrivePI config field")
+        setattr(config, name, value)
+    return DrivePI.from_pretrained(path, config=config, dtype=dtype).to(device)
 
 
 def load_default(device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> DrivePI:

@@ -28,6 +28,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser("train", help="train DrivePI on the synthetic world (resumes from OUT's checkpoint)")
     train.add_argument("--out", default="runs/drivepi-tiny", help="run directory: checkpoint/, losses.jsonl, loss.png")
     train.add_argument("--init", default=None, help="checkpoint to start from (default: a fresh tiny model)")
+    train.add_argument("--init-set", default="", metavar="FIELD=VALUE,…",
+                       help="config fields to change on --init, e.g. use_feature_grounding=true (new parts start at zero)")
     train.add_argument("--seed", type=int, default=0, help="seed of the weights and of the training scenes")
     train.add_argument("--steps", default="encoder=300,align=30,finetune=470",
                        help="steps per stage, e.g. encoder=300,align=30,finetune=470 (0 or absent skips a stage)")
@@ -104,17 +106,32 @@ def parse_steps(text: str) -> dict[str, int]:
     return steps
 
 
+def parse_overrides(text: str) -> dict[str, object]:
+    """``use_bev_skip=true,patch_size=5`` → {"use_bev_skip": True, "patch_size": 5} (values read as JSON)."""
+    overrides: dict[str, object] = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--init-set: {item!r} is not FIELD=VALUE")
+        try:
+            overrides[name] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[name] = value
+    return overrides
+
+
 def run_train(args: argparse.Namespace) -> None:
     from .train import TrainConfig, Trainer
 
     try:
-        config = TrainConfig(out_dir=args.out, init=args.init, seed=args.seed, steps=parse_steps(args.steps),
+        config = TrainConfig(out_dir=args.out, init=args.init, init_overrides=parse_overrides(args.init_set),
+                             seed=args.seed, steps=parse_steps(args.steps),
                              batch_size=args.batch_size, questions_per_scene=args.questions,
                              checkpoint_every=args.checkpoint_every, threads=args.threads, device=args.device,
                              loader_workers=args.loader_workers)
+        trainer = Trainer(config)
     except ValueError as error:
         raise SystemExit(str(error)) from None
-    trainer = Trainer(config)
     if trainer.state["step"]:
         print(f"resuming {args.out} at step {trainer.state['step']} of {config.total_steps}", file=sys.stderr)
     trainer.train()

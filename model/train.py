@@ -27,6 +27,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -60,6 +61,7 @@ class TrainConfig:
 
     out_dir: str = "runs/drivepi-tiny"
     init: str | None = None  # checkpoint to start from; None: a fresh tiny model with the default tokenizer
+    init_overrides: dict[str, Any] = field(default_factory=dict)  # config fields changed on ``init`` (load_model)
     seed: int = 0
     steps: dict[str, int] = field(default_factory=lambda: {"encoder": 300, "align": 30, "finetune": 470})
     batch_size: int = 2
@@ -248,7 +250,7 @@ class Trainer:
         if self.state["step"]:
             self.model = load_model(self.checkpoint_dir)
         elif config.init is not None:
-            self.model = load_model(config.init)
+            self.model = load_model(config.init, **config.init_overrides)
         else:
             model_config = DrivePIConfig.from_pretrained(DEFAULT_DIR)
             self.model = build_model(model_config, load_tokenizer(DEFAULT_DIR), seed=config.seed)

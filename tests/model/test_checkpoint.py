@@ -151,10 +151,10 @@ def test_checkpoint_without_the_bev_skip_loads_with_it_unchanged(scenes, tmp_pat
     without.attach_tokenizer(load_tokenizer(DEFAULT_DIR))
     without.save_pretrained(tmp_path)
     assert not any(k.startswith("bev_decoder.skip") for k in load_file(tmp_path / "model.safetensors"))
-    config_path = tmp_path / "config.json"
-    config_path.write_text(config_path.read_text().replace('"use_bev_skip": false', '"use_bev_skip": true'))
-    with_skip = load_model(tmp_path)
+    with_skip = load_model(tmp_path, use_bev_skip=True)
     assert with_skip.bev_decoder.skip is not None and not with_skip.bev_decoder.skip.weight.any()
     before, after = without.eval().predict(scenes[:1])[0], with_skip.predict(scenes[:1])[0]
     assert (before.occupancy == after.occupancy).all() and (before.flow == after.flow).all()
     assert (before.trajectory == after.trajectory).all()
+    with pytest.raises(ValueError, match="use_bev_skpi: not a DrivePI config field"):
+        load_model(tmp_path, use_bev_skpi=True)

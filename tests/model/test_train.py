@@ -190,6 +190,9 @@ def test_train_command_trains_on_the_named_device(tmp_path, small_checkpoint):
     result = subprocess.run([*command, "--device", "cpu"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert json.loads((tmp_path / "run" / "checkpoint" / "trainer_state.json").read_text()) == {"step": 1}
+    fresh = [*command, "--out", str(tmp_path / "fresh")]  # the last --out wins: a run that has not started
+    refused = subprocess.run([*fresh, "--init-set", "use_bev_skpi=true"], capture_output=True, text=True, timeout=120)
+    assert refused.returncode != 0 and "use_bev_skpi: not a DrivePI config field" in refused.stderr
     refusals = [("gpu0", "not a torch device")] + ([] if torch.cuda.is_available() else [("cuda", "no CUDA device")])
     for device, reason in refusals:
         refused = subprocess.run([*command, "--device", device], capture_output=True, text=True, timeout=120)
