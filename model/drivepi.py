@@ -198,6 +198,19 @@ class DrivePI(PreTrainedModel):
         embeds = self.llm.embed_tokens(input_ids)
         if self.grounding is None:
             return embeds
+        rows, cols, voxels = self.written_positions(input_ids)
+        if not len(rows):
+            return embeds
+        features = None
+        if self.grounding.features is not None:
+            if scene_features is None:
+                raise ValueError("this model grounds positions in the scene's features: pass scene_features")
+            features = scene_features()[rows]
+        grounding = self.grounding(voxels, features)
+        return embeds.index_put((rows, cols), embeds[rows, cols] + grounding)
+
+    def written_positions(self, input_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every ``</OCC>`` closing one in-grid ``<OCC>(i, j, k)``: its row [N], column [N] and voxel [N, 3]."""
         closes = (input_ids == self.occ_close_id).nonzero().tolist()  # decode steps: almost always none
         found, places = [], []
         for row, col in closes:
@@ -209,16 +222,12 @@ class DrivePI(PreTrainedModel):
             if len(voxels) == 1 and all(0 <= v < n for v, n in zip(voxels[0], self.config.occupancy_grid)):
                 found.append((row, col))
                 places.append(voxels[0])
+        device = input_ids.device
         if not found:
-            return embeds
-        rows, cols = torch.tensor(found, device=embeds.device).T
-        features = None
-        if self.grounding.features is not None:
-            if scene_features is None:
-                raise ValueError("this model grounds positions in the scene's features: pass scene_features")
-            features = scene_features()[rows]
-        grounding = self.grounding(torch.tensor(places, device=embeds.device), features)
-        return embeds.index_put((rows, cols), embeds[rows, cols] + grounding)
+            empty = torch.zeros(0, dtype=torch.long, device=device)
+            return empty, empty, torch.zeros(0, 3, dtype=torch.long, device=device)
+        rows, cols = torch.tensor(found, device=device).T
+        return rows, cols, torch.tensor(places, device=device)
 
     def question_ids(self, question: str) -> list[int]:
         return self.tokenizer(prompts.chat_question(question), add_special_tokens=False).input_ids

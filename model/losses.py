@@ -22,7 +22,7 @@ from drivepi.clients.wire import FREE_LABEL
 
 OCC_IGNORE_INDEX = 255
 LM_IGNORE_INDEX = -100
-TOTAL_TERMS = ("lm", "occ", "flow", "action")
+TOTAL_TERMS = ("lm", "occ", "flow", "action", "ground")
 _EPS = 1e-7
 
 
@@ -337,7 +337,7 @@ def lm_loss(logits: Tensor, labels: Tensor, *, ignore_index: int = LM_IGNORE_IND
 
 
 def total_loss(terms: dict[str, Tensor], weights: dict[str, float] | None = None) -> Tensor:
-    """λ1·lm + λ2·occ + λ3·flow + λ4·action, all λ = 1 unless ``weights`` overrides some.
+    """λ1·lm + λ2·occ + λ3·flow + λ4·action (+ our grounding probe), all λ = 1 unless ``weights`` overrides some.
 
     Terms absent from ``terms`` are skipped (a batch without text has no ``lm``); other keys, such as
     the occupancy components, are ignored. An unknown key in ``weights`` is an error, not a silent no-op.

@@ -128,6 +128,9 @@ class PositionGrounding(nn.Module):
         self.height = nn.Embedding(config.occupancy_grid[2], self.width)
         self.upsample = config.upsample_factor  # voxels per BEV cell along x and y
         self.features = VoxelFeatureProjection(config.bev_channels, self.width) if config.use_feature_grounding else None
+        # Training only: the voxel's class read from the LLM's last hidden state at </OCC> (train.grounding_loss),
+        # so the model learns to work out the answer where the evidence is before it learns to carry it on.
+        self.probe = nn.Linear(self.width, config.num_classes) if config.use_feature_grounding else None
 
     def forward(self, voxels: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
         """Grid indices [N, 3] (long), and F_out [N, C, X, Y] of each one's scene → embeddings [N, C_l]."""

@@ -204,7 +204,27 @@ def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], 
 
         text = model.llm(inputs_embeds=model.text_embeddings(ids, scene_features), cache=cache, use_cache=True)
         terms["lm"] = sequence_lm_loss(model.lm_head(text.last_hidden_state), labels)
+        if model.grounding is not None and model.grounding.probe is not None:
+            truth = torch.stack([s.labels for s in samples]).long().to(device)
+            grounding = grounding_loss(model, ids, text.last_hidden_state, truth.repeat_interleave(questions, dim=0))
+            if grounding is not None:
+                terms["ground"] = grounding
     return terms
+
+
+def grounding_loss(model: DrivePI, ids: torch.Tensor, hidden: torch.Tensor, labels: torch.Tensor) -> torch.Tensor | None:
+    """Cross-entropy of the voxel's class, probed from the hidden state at each written position's ``</OCC>``.
+
+    ``ids``/``hidden`` [R, L(, C_l)] are question rows, ``labels`` [R, X, Y, Z] their scenes' truth. Without
+    it the answer has to learn, at once, to compute the answer at ``</OCC>`` and to read it from there,
+    and neither gets a gradient until the other exists: the status answers sat at "Yes." for 900 steps.
+    """
+    rows, cols, voxels = model.written_positions(ids)
+    if not len(rows):
+        return None
+    i, j, k = voxels.unbind(dim=1)
+    logits = model.grounding.probe(hidden[rows, cols])  # (N, classes)
+    return F.cross_entropy(logits.float(), labels[rows, i, j, k])
 
 
 def trainable_parameters(model: DrivePI, stage: str) -> list[torch.nn.Parameter]:
@@ -375,7 +395,7 @@ def _progress_bar(total: int, start: int):
     bar = tqdm(total=total, initial=start, unit="step", file=sys.stderr, dynamic_ncols=True)
 
     def update(stage: str, record: dict) -> None:
-        shown = {k: f"{record[k]:.3f}" for k in ("loss", "lm", "occ", "flow", "action") if k in record}
+        shown = {k: f"{record[k]:.3f}" for k in ("loss", "lm", "ground", "occ", "flow", "action") if k in record}
         bar.set_description(stage)
         bar.set_postfix(shown, refresh=False)
         bar.update(1)
@@ -394,7 +414,7 @@ def plot_losses(log_path: Path, out_path: Path) -> None:
         return
     steps = np.array([r["step"] for r in records])
     fig, ax = plt.subplots(figsize=(9, 4.5))
-    for term in ("loss", "lm", "occ", "flow", "action"):
+    for term in ("loss", "lm", "ground", "occ", "flow", "action"):
         values = np.array([r.get(term, np.nan) for r in records], dtype=float)
         if np.isfinite(values).any():
             ax.plot(steps, _smooth(values), label=term)

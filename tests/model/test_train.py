@@ -29,6 +29,7 @@ from drivepi.model.train import (
     TrainConfig,
     Trainer,
     WorldStream,
+    grounding_loss,
     trainable_parameters,
     training_step,
 )
@@ -73,7 +74,7 @@ def test_repeated_steps_on_one_batch_lower_every_loss(small_checkpoint, samples)
         total_loss(terms).backward()
         optimizer.step()
         history.append({k: float(v.detach()) for k, v in terms.items()})
-    for term in ("lm", "occ"):
+    for term in ("lm", "occ", "ground"):
         assert history[-1][term] < 0.8 * history[0][term], (term, history[0][term], history[-1][term])
     assert history[-1]["flow"] < history[0]["flow"]
 
@@ -197,3 +198,21 @@ def test_train_command_trains_on_the_named_device(tmp_path, small_checkpoint):
     for device, reason in refusals:
         refused = subprocess.run([*command, "--device", device], capture_output=True, text=True, timeout=120)
         assert refused.returncode != 0 and f"device: '{device}'" in refused.stderr and reason in refused.stderr
+
+
+def test_the_grounding_probe_reads_the_written_voxels_class(small_checkpoint):
+    model = load_model(small_checkpoint)
+    ids = torch.tensor([model.question_ids("Is the position <OCC>(120, 34, 5)</OCC> occupied?"),
+                        model.question_ids("Is the position <OCC>(210, 34, 5)</OCC> occupied?")])  # off the grid
+    rows, cols, voxels = model.written_positions(ids)
+    assert rows.tolist() == [0] and voxels.tolist() == [[120, 34, 5]] and ids[0, cols[0]] == model.occ_close_id
+    hidden = torch.zeros(2, ids.shape[1], model.config.text_config.hidden_size)
+    labels = torch.full((2, *model.config.occupancy_grid), 16)
+    labels[0, 120, 34, 5] = 3
+    with torch.no_grad():
+        model.grounding.probe.weight.zero_()
+        model.grounding.probe.bias.copy_(torch.nn.functional.one_hot(torch.tensor(3), model.config.num_classes) * 10.0)
+    assert grounding_loss(model, ids, hidden, labels) < 1e-3  # the probe names class 3, the voxel's class
+    labels[0, 120, 34, 5] = 16
+    assert grounding_loss(model, ids, hidden, labels) > 5.0
+    assert grounding_loss(model, ids[1:], hidden[1:], labels[1:]) is None  # no in-grid position: no term
