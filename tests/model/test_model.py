@@ -211,7 +211,8 @@ def test_bad_image_bytes_name_the_camera(model, scene_factory):
 
 # Parameters that may legitimately get no gradient from one batch. Embedding tables get sparse row
 # gradients (only the tokens present), but the tensor as a whole is nonzero, so none is needed here.
-NO_GRAD_EXPECTED: set[str] = set()
+# The grounding probe learns only from train.grounding_loss (tests/model/test_train.py), not from these losses.
+NO_GRAD_EXPECTED: set[str] = {"grounding.probe.weight", "grounding.probe.bias"}
 
 
 def test_gradients_reach_every_trainable_part(model, scenes):
