@@ -91,6 +91,13 @@ class PrefixState:
         return DynamicCache(ddp_cache_data=[(k.clone(), v.clone()) for k, v in zip(self.keys, self.values)])
 
 
+def row_scenes(rows: torch.Tensor, num_rows: int, num_scenes: int) -> torch.Tensor:
+    """Scene index of each of ``rows``, when ``num_rows`` rows hold ``num_scenes`` scenes' questions scene by scene."""
+    if num_rows % num_scenes:
+        raise ValueError(f"{num_rows} question rows cannot be split evenly over {num_scenes} scenes")
+    return rows // (num_rows // num_scenes)
+
+
 @dataclass
 class HeadOutputs:
     occupancy: torch.Tensor  # [B, X, Y, Z] uint8 labels
@@ -170,7 +177,6 @@ class DrivePI(PreTrainedModel):
         elif isinstance(module, DrivePI) and module.layer_weights is not None:
             init.zeros_(module.layer_weights)
 
-
     # ------------------------------------------------------------------------------------------ tokens
 
     def attach_tokenizer(self, tokenizer: PreTrainedTokenizerBase) -> None:
@@ -192,8 +198,10 @@ class DrivePI(PreTrainedModel):
                         scene_features: Callable[[], torch.Tensor] | None = None) -> torch.Tensor:
         """Token embeddings [B, L, C_l], each ``</OCC>`` closing a valid position plus that voxel's grounding.
 
-        ``scene_features`` gives F_out [B, C, X, Y] of each row's scene, for feature grounding; it is only
-        called when a row has a position (decode steps almost never do, so they skip the BEV decoder).
+        ``scene_features`` gives F_out [S, C, X, Y] of the rows' scenes, for feature grounding: one per row,
+        or per B / S rows laid out scene by scene (as ``DynamicCache.batch_repeat_interleave`` lays out a
+        scene's questions). It is only called when a row has a position (decode steps almost never do, so
+        they skip the BEV decoder).
         """
         embeds = self.llm.embed_tokens(input_ids)
         if self.grounding is None:
@@ -201,12 +209,15 @@ class DrivePI(PreTrainedModel):
         rows, cols, voxels = self.written_positions(input_ids)
         if not len(rows):
             return embeds
-        features = None
+        cells = None
         if self.grounding.features is not None:
             if scene_features is None:
                 raise ValueError("this model grounds positions in the scene's features: pass scene_features")
-            features = scene_features()[rows]
-        grounding = self.grounding(voxels, features)
+            features = scene_features()
+            up = self.config.upsample_factor  # voxels per BEV cell along x and y
+            scenes = row_scenes(rows, input_ids.shape[0], features.shape[0])
+            cells = features[scenes, :, voxels[:, 0] // up, voxels[:, 1] // up]  # (N, C): only the cells asked about
+        grounding = self.grounding(voxels, cells)
         return embeds.index_put((rows, cols), embeds[rows, cols] + grounding)
 
     def written_positions(self, input_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -126,21 +126,17 @@ class PositionGrounding(nn.Module):
         self.width = config.text_config.hidden_size
         self.within_patch = nn.Embedding(self.voxels_per_patch**2, self.width)
         self.height = nn.Embedding(config.occupancy_grid[2], self.width)
-        self.upsample = config.upsample_factor  # voxels per BEV cell along x and y
         self.features = VoxelFeatureProjection(config.bev_channels, self.width) if config.use_feature_grounding else None
         # Training only: the voxel's class read from the LLM's last hidden state at </OCC> (train.grounding_loss),
         # so the model learns to work out the answer where the evidence is before it learns to carry it on.
         self.probe = nn.Linear(self.width, config.num_classes) if config.use_feature_grounding else None
 
-    def forward(self, voxels: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
-        """Grid indices [N, 3] (long), and F_out [N, C, X, Y] of each one's scene → embeddings [N, C_l]."""
+    def forward(self, voxels: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
+        """Grid indices [N, 3] (long), and with feature grounding F_out at each one's BEV cell [N, C] → [N, C_l]."""
         p = self.voxels_per_patch
         i, j, k = voxels.unbind(dim=1)
         place = sincos_embedding(i // p, j // p, self.width).to(self.height.weight)
         grounding = place + self.within_patch((i % p) * p + j % p) + self.height(k)
-        if self.features is None:
+        if self.features is None or cells is None:
             return grounding
-        if features is None:
-            raise ValueError("this model grounds positions in the scene's features (use_feature_grounding); pass them")
-        cells = features[torch.arange(len(voxels), device=voxels.device), :, i // self.upsample, j // self.upsample]
         return grounding + self.features(cells.to(grounding.dtype))

@@ -38,7 +38,7 @@ from transformers import DynamicCache
 
 from .checkpoint import DEFAULT_DIR, build_model, load_model
 from .config import DrivePIConfig
-from .drivepi import DrivePI
+from .drivepi import DrivePI, row_scenes
 from .losses import LM_IGNORE_INDEX, total_loss
 from .preprocess import SceneBatch, preprocess
 from .tokenizer import load_tokenizer
@@ -198,15 +198,14 @@ def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], 
         labels = torch.cat([F.pad(t, (0, length - t.shape[1]), value=LM_IGNORE_INDEX) for _, t in encoded]).to(device)
         # Right padding needs no attention mask: pads come after every real token of their row.
         cache.batch_repeat_interleave(questions)
-        def scene_features() -> torch.Tensor:  # F_out of each question's scene, for feature grounding
-            grounded = model.bev_decoder(vision, bev) if features is None or not dense_through_llm else features
-            return grounded.repeat_interleave(questions, dim=0)
+        def scene_features() -> torch.Tensor:  # F_out of the scenes, for feature grounding
+            return model.bev_decoder(vision, bev) if features is None or not dense_through_llm else features
 
         text = model.llm(inputs_embeds=model.text_embeddings(ids, scene_features), cache=cache, use_cache=True)
         terms["lm"] = sequence_lm_loss(model.lm_head(text.last_hidden_state), labels)
         if model.grounding is not None and model.grounding.probe is not None:
             truth = torch.stack([s.labels for s in samples]).long().to(device)
-            grounding = grounding_loss(model, ids, text.last_hidden_state, truth.repeat_interleave(questions, dim=0))
+            grounding = grounding_loss(model, ids, text.last_hidden_state, truth)
             if grounding is not None:
                 terms["ground"] = grounding
     return terms
@@ -215,7 +214,8 @@ def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], 
 def grounding_loss(model: DrivePI, ids: torch.Tensor, hidden: torch.Tensor, labels: torch.Tensor) -> torch.Tensor | None:
     """Cross-entropy of the voxel's class, probed from the hidden state at each written position's ``</OCC>``.
 
-    ``ids``/``hidden`` [R, L(, C_l)] are question rows, ``labels`` [R, X, Y, Z] their scenes' truth. Without
+    ``ids``/``hidden`` [R, L(, C_l)] are question rows, ``labels`` [S, X, Y, Z] their scenes' truth (rows
+    scene by scene, as :func:`row_scenes` reads them). Without
     it the answer has to learn, at once, to compute the answer at ``</OCC>`` and to read it from there,
     and neither gets a gradient until the other exists: the status answers sat at "Yes." for 900 steps.
     """
@@ -224,7 +224,7 @@ def grounding_loss(model: DrivePI, ids: torch.Tensor, hidden: torch.Tensor, labe
         return None
     i, j, k = voxels.unbind(dim=1)
     logits = model.grounding.probe(hidden[rows, cols])  # (N, classes)
-    return F.cross_entropy(logits.float(), labels[rows, i, j, k])
+    return F.cross_entropy(logits.float(), labels[row_scenes(rows, ids.shape[0], labels.shape[0]), i, j, k])
 
 
 def trainable_parameters(model: DrivePI, stage: str) -> list[torch.nn.Parameter]:
