@@ -119,3 +119,21 @@ def prefix(model, scenes):
     from drivepi.model.preprocess import preprocess
 
     return model.encode(preprocess(scenes[:1], model.config))
+
+
+@pytest.fixture
+def make_engine(model):
+    """``make_engine(config=None, observer=None)``: a started Engine on the tiny model, stopped when the test ends."""
+    from drivepi.service.engine import Engine, EngineConfig
+
+    engines = []
+
+    def make(config=None, observer=None):
+        engine = Engine(model, config or EngineConfig(), observer=observer)
+        engine.start()
+        engines.append(engine)
+        return engine
+
+    yield make
+    for engine in engines:
+        engine.stop()

@@ -13,28 +13,12 @@ from pathlib import Path
 import pytest
 
 from drivepi.service.app import create_app
-from drivepi.service.engine import Engine, EngineConfig, EngineObserver
+from drivepi.service.engine import Engine, EngineConfig
 from drivepi.service.runtime import READY, Runtime
 from drivepi.service.settings import Settings
 
 # The server helpers live with the HTTP tests; they are a module, not a conftest, so put them on the path.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "service"))
-
-
-@pytest.fixture
-def make_engine(model):
-    """``make_engine(config=None, observer=None)``: a started Engine on the tiny model, stopped at the end."""
-    engines = []
-
-    def make(config: EngineConfig | None = None, observer: EngineObserver | None = None) -> Engine:
-        engine = Engine(model, config or EngineConfig(), observer=observer)
-        engine.start()
-        engines.append(engine)
-        return engine
-
-    yield make
-    for engine in engines:
-        engine.stop()
 
 
 @pytest.fixture

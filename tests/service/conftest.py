@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from drivepi.clients.wire import Ego, Scene
-from drivepi.service.engine import Engine, EngineConfig, EngineObserver
+from drivepi.service.engine import EngineObserver
 
 
 def lidar_scene(seed: int, num_points: int = 6_000) -> Scene:
@@ -105,19 +105,3 @@ def reference_answer(model, reference_prefixes) -> Callable[..., Any]:
         return memo[key]
 
     return answer
-
-
-@pytest.fixture
-def make_engine(model):
-    """``make_engine(config=None, observer=None)``: a started Engine, stopped when the test ends."""
-    engines = []
-
-    def make(config: EngineConfig | None = None, observer: EngineObserver | None = None) -> Engine:
-        engine = Engine(model, config or EngineConfig(), observer=observer)
-        engine.start()
-        engines.append(engine)
-        return engine
-
-    yield make
-    for engine in engines:
-        engine.stop()
