@@ -1,17 +1,26 @@
 # Fresh-machine entry points: `make serve` and `make test` create .venv, install what they need, and run.
+# `make serve` installs the serve extra only; `make test` (and the other targets) everything.
 VENV ?= .venv
 PYTHON ?= python3
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha256sum | cut -c1-12)
+HASH := $(shell cat pyproject.toml | sha256sum | cut -c1-12)
+SERVE_STAMP := $(VENV)/.installed-serve-$(HASH)
+STAMP := $(VENV)/.installed-all-$(HASH)
 
 .PHONY: serve test test-slow test-reliability lint bench clean
 
+$(SERVE_STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q -e '.[serve]'
+	rm -f $(VENV)/.installed-serve-* && touch $(SERVE_STAMP)
+
+# Everything installs the serve extra too, so it stamps both.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q -e '.[serve,train,dev]'
-	rm -f $(VENV)/.installed-* && touch $(STAMP)
+	rm -f $(VENV)/.installed-* && touch $(STAMP) $(SERVE_STAMP)
 
-serve: $(STAMP)
+serve: $(SERVE_STAMP)
 	$(BIN)/drivepi serve
 
 lint: $(STAMP)

@@ -18,7 +18,7 @@ import functools
 import os
 import re
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -167,8 +167,7 @@ def run_ask(args: argparse.Namespace) -> None:
         if args.no_stream:
             print(client.answer(sid, args.question, **params))
             return
-        tokens: Iterator[str] = client.answer(sid, args.question, stream=True, **params)  # type: ignore[assignment]
-        for token in tokens:
+        for token in client.stream_answer(sid, args.question, **params):
             sys.stdout.write(token)
             sys.stdout.flush()
         sys.stdout.write("\n")

@@ -66,11 +66,22 @@ def occupancy_summary(labels: np.ndarray) -> str:
     return f"{total} occupied voxels of {labels.size} ({top})"
 
 
-def run_demo(args: argparse.Namespace) -> None:
+def load_for_command(path: str | None, device: str = "cpu"):
+    """The model of ``--model`` (default: the embedded one) on ``device``; a checkpoint or device that does
+    not load is one ``error:`` line and exit status 1, not a traceback."""
     from .checkpoint import load_default, load_model
+
+    try:
+        return load_model(path, device=device) if path else load_default(device=device)
+    except (OSError, ValueError, RuntimeError, KeyError) as exc:
+        flag = "--model" if path else f"--device {device}"
+        raise SystemExit(f"drivepi: error: {flag}: {exc}") from None
+
+
+def run_demo(args: argparse.Namespace) -> None:
     from .world import generate_scene
 
-    model = load_model(args.model) if args.model else load_default()
+    model = load_for_command(args.model)
     scene, truth = generate_scene(args.seed)
     start = time.perf_counter()
     prediction = model.predict([scene], [args.question])[0]
@@ -141,11 +152,10 @@ def run_train(args: argparse.Namespace) -> None:
 def run_eval(args: argparse.Namespace) -> None:
     import torch
 
-    from .checkpoint import load_default, load_model
     from .evaluate import EvalConfig, evaluate, format_tables
 
     torch.set_num_threads(args.threads)
-    model = load_model(args.model, device=args.device) if args.model else load_default(device=args.device)
+    model = load_for_command(args.model, args.device)
     report = evaluate(model, EvalConfig(num_scenes=args.scenes, seed=args.seed, text=not args.no_text), progress=True)
     if args.json == "-":
         print(json.dumps(report, indent=2))

@@ -2,7 +2,6 @@
 
 import sys
 
-from .server import serve
-from .settings import Settings
+from .cli import serve_main
 
-serve(Settings.from_cli(sys.argv[1:]))
+sys.exit(serve_main(sys.argv[1:]))

@@ -18,11 +18,12 @@ from contextlib import asynccontextmanager
 from fastapi import APIRouter, Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .deps import RuntimeDep, require_api_key
-from .errors import error_body, install_error_handlers
+from .errors import ApiError, error_body, install_error_handlers
 from .openapi import ERROR_RESPONSES
 from .routes import answer, infer, openai, pictures, scenes, system, world
 from .routes.viewer import install_viewer
@@ -139,7 +140,8 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
         if runtime.engine is not None:
             runtime.engine.stop()
 
-    app = FastAPI(
+    # /docs and /redoc with Swagger UI and ReDoc from the fastapi-offline package, not from a CDN.
+    app = FastAPIOffline(
         title="DrivePI Serve",
         version="1.0.0",
         description="Driving questions, 3D occupancy, occupancy flow and planned trajectories from one forward pass.",
@@ -161,6 +163,8 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     async def models(runtime: RuntimeDep) -> dict:
         """The model card in OpenAI's list shape: id, object, created, owned_by, then preset, sizes, classes,
         grid, dtype, device, trained or not."""
+        if runtime.model is None:  # no card to show while loading, or after a failed load
+            raise ApiError(503, "not_ready", f"the server is {runtime.phase}; retry shortly", {"Retry-After": "2"})
         return {"object": "list", "data": [openai.model_entry(runtime)]}
 
     app.include_router(v1)

@@ -82,9 +82,19 @@ def _respond(error: ApiError) -> JSONResponse:
 
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
-    async def on_validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+    async def on_validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        is_json = content_type == "application/json" or content_type.endswith("+json")
+        if not is_json and any(e["loc"] == ("body",) and e["type"] == "model_attributes_type" for e in exc.errors()):
+            # FastAPI reads a JSON body only when it is declared JSON; anything else arrives as bytes.
+            return _respond(ApiError(415, "unsupported_media_type",
+                                     f"send the body as application/json, not {content_type or 'nothing'!r}"))
         problems = []
         for error in exc.errors():
+            if error["type"] == "json_invalid":  # loc is ("body", position): json's offset in characters
+                reason = (error.get("ctx") or {}).get("error", "invalid JSON")
+                problems.append(f"body: invalid JSON at character offset {error['loc'][-1]}: {reason}")
+                continue
             where = ".".join(str(part) for part in error["loc"] if part not in ("body", "query", "path"))
             problems.append(f"{where or 'body'}: {error['msg']}")
         status, type_ = 422, "invalid_parameter"

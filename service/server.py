@@ -10,7 +10,7 @@ from types import FrameType
 import uvicorn
 
 from .app import create_app
-from .runtime import Runtime
+from .runtime import FAILED, Runtime
 from .settings import Settings
 
 log = logging.getLogger("drivepi.service")
@@ -28,6 +28,7 @@ class DrainingServer(uvicorn.Server):
         super().__init__(config)
         self.runtime = runtime
         self._drain_task: asyncio.Task | None = None
+        self.model_failed = False
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
         if self._drain_task is not None or self.runtime.phase != "ready":
@@ -43,11 +44,19 @@ class DrainingServer(uvicorn.Server):
         await self.runtime.drain()
         self.should_exit = True
 
+    async def on_tick(self, counter: int) -> bool:
+        # A model that failed to load ends the process (status 1) rather than leave it answering 503.
+        self.model_failed = self.model_failed or self.runtime.phase == FAILED
+        return self.model_failed or await super().on_tick(counter)
 
-def serve(settings: Settings) -> None:
+
+def serve(settings: Settings) -> int:
+    """Serve until SIGTERM (then 0, after the drain) or a failed model load (then 1, the error logged)."""
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     runtime = Runtime(settings)
     app = create_app(settings, runtime)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
                             access_log=False, timeout_graceful_shutdown=int(settings.drain_timeout_s) + 5)
-    DrainingServer(config, runtime).run()
+    server = DrainingServer(config, runtime)
+    server.run()
+    return 1 if server.model_failed else 0

@@ -15,7 +15,18 @@ from drivepi.model.world.builder import World
 from drivepi.model.world.config import CameraConfig
 from drivepi.model.world.geometry import range_pairs, rotate
 from drivepi.model.world.raycast import GROUND, cast_rays
-from drivepi.model.world.render import CLASS_COLORS
+
+# What each class is painted in the synthetic camera images (nuScenes-lidarseg colours), indexed by label.
+# The embedded model was trained on pictures painted so: this is the world's look, not the BEV legend's
+# palette (render.CLASS_COLORS), and changing it changes what the cameras show the model.
+CAMERA_CLASS_COLORS = np.array(
+    [
+        [255, 158, 0], [255, 99, 71], [255, 140, 0], [255, 127, 80], [233, 150, 70], [220, 20, 60],
+        [255, 61, 99], [0, 0, 230], [47, 79, 79], [112, 128, 144], [0, 207, 191], [175, 0, 75],
+        [75, 0, 75], [112, 180, 60], [222, 184, 135], [0, 175, 0], [255, 255, 255],
+    ],
+    dtype=np.uint8,
+)
 
 # nuScenes calibration, rounded: optical-axis yaw (deg, ego frame), position (m) and focal length (px)
 # at the native 1600 px width. The back camera is the wide one.
@@ -141,12 +152,12 @@ def render_image(world: World, rig: CameraRig, index: int, config: CameraConfig)
     target = hits.target[on_box]
     sunlit = np.clip(rotate(world.sun[None].astype(np.float32), hits.normal[on_box])[:, 0], 0.0, 1.0)
     brightness = (boxes.tints[target] * (0.45 + 0.55 * sunlit)).astype(np.float32)
-    colour[on_box] = CLASS_COLORS[boxes.labels[target]] * brightness[:, None]
+    colour[on_box] = CAMERA_CLASS_COLORS[boxes.labels[target]] * brightness[:, None]
     ground = np.flatnonzero(hits.target == GROUND)
     points = origin[None] + hits.distance[ground, None] * directions[ground]
     labels, paint = world.ground.classify(points[:, 0], points[:, 1])
     shade = np.float32(0.55 + 0.45 * max(float(world.sun[2]), 0.0))
-    colour[ground] = np.where(paint[:, None], PAINT, CLASS_COLORS[labels]) * shade
+    colour[ground] = np.where(paint[:, None], PAINT, CAMERA_CLASS_COLORS[labels]) * shade
     # Aerial perspective: far surfaces fade towards the haze colour (the sky, at infinite distance, keeps its own).
     haze = np.where(np.isfinite(hits.distance), 1.0 - np.exp(-np.minimum(hits.distance, config.far) / 150.0), 0.0)
     colour += (HAZE - colour) * haze[:, None].astype(np.float32)

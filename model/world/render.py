@@ -30,22 +30,25 @@ from drivepi.clients.wire import (
 )
 from drivepi.model.world.groundtruth import GROUND_LEVEL
 
-# nuScenes-lidarseg colours for the 16 OpenOcc classes, and white for free (index 16).
-CLASS_COLORS = np.array(
-    [
-        [255, 158, 0], [255, 99, 71], [255, 140, 0], [255, 127, 80], [233, 150, 70], [220, 20, 60],
-        [255, 61, 99], [0, 0, 230], [47, 79, 79], [112, 128, 144], [0, 207, 191], [175, 0, 75],
-        [75, 0, 75], [112, 180, 60], [222, 184, 135], [0, 175, 0], [255, 255, 255],
-    ],
-    dtype=np.uint8,
-)
+# The Occ3D / OpenOcc occupancy palette (as SurroundOcc, Occ3D and FlashOcc draw nuScenes occupancy), by class
+# name, and white for free: every picture of occupancy in the literature uses these colours.
+_PALETTE = {
+    "barrier": (255, 120, 50), "bicycle": (255, 192, 203), "bus": (255, 255, 0), "car": (0, 150, 245),
+    "construction_vehicle": (0, 255, 255), "motorcycle": (200, 180, 0), "pedestrian": (255, 0, 0),
+    "traffic_cone": (255, 240, 150), "trailer": (135, 60, 0), "truck": (160, 32, 240),
+    "driveable_surface": (255, 0, 255), "other_flat": (139, 137, 137), "sidewalk": (75, 0, 75),
+    "terrain": (150, 240, 80), "manmade": (230, 230, 250), "vegetation": (0, 175, 0), "free": (255, 255, 255),
+}
+CLASS_COLORS = np.array([_PALETTE[name] for name in CLASSES], dtype=np.uint8)  # [17, 3], indexed by label
 SHEET_ORDER = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 Z_MIN = RANGE_MIN[2]
 Z_MAX = round(RANGE_MIN[2] + GRID_SHAPE[2] * VOXEL_SIZE, 6)  # 5.4 m, the top of the grid
 _RANGE_MAX = (RANGE_MIN[0] + GRID_SHAPE[0] * VOXEL_SIZE, RANGE_MIN[1] + GRID_SHAPE[1] * VOXEL_SIZE)
 _EGO_BOX = np.array([[-0.75, 0.925], [3.33, 0.925], [3.33, -0.925], [-0.75, -0.925], [-0.75, 0.925]])  # rear axle at 0
 _MIN_ARROW_SPEED = 0.3  # m/s; slower voxels get no arrow (sensor noise, parked cars)
-_EGO, _PATH, _WAYPOINT, _ARROW = (20, 20, 20), (230, 0, 0), (120, 0, 0), (0, 0, 0)
+# The trajectory is pure blue, the colour furthest from every class colour (car's blue is 150 away).
+_EGO, _PATH, _WAYPOINT, _ARROW = (20, 20, 20), (0, 0, 255), (0, 0, 120), (0, 0, 0)
+DEFAULT_Z_MIN = 0.2  # the bottom of the default band of the HTTP picture: above the ground layer [-0.2, 0.2) m
 LEGEND_WIDTH = 190
 
 
@@ -128,12 +131,15 @@ def bev_image(labels: np.ndarray, flow: np.ndarray | None = None, trajectory: np
         _draw_segments(image, *_arrow_segments(_to_pixels(centres, scale), _to_pixels(tips, scale), 1.5 * scale),
                        _ARROW)
 
-    outline = _to_pixels(_EGO_BOX, scale)
-    _draw_segments(image, outline[:-1], outline[1:], _EGO, width=2)
     if trajectory is not None:
         path = _to_pixels(np.vstack([[0.0, 0.0], np.asarray(trajectory, dtype=np.float64)]), scale)
         _draw_segments(image, path[:-1], path[1:], _PATH, width=2)
         _draw_segments(image, path[1:] - 2, path[1:] + 2, _WAYPOINT, width=3)
+    outline = _to_pixels(_EGO_BOX, scale)
+    _draw_segments(image, outline[:-1], outline[1:], _EGO, width=2)
+    # A forward arrow in the box (rear axle to bumper), over the trajectory's start.
+    heading = _to_pixels(np.array([[-0.3, 0.0], [_EGO_BOX[1, 0] - 0.2, 0.0]]), scale)
+    _draw_segments(image, *_arrow_segments(heading[:1], heading[1:], 2.0 * scale), _EGO, width=2)
     return image
 
 
@@ -171,7 +177,9 @@ def bev_picture(labels: np.ndarray, flow: np.ndarray | None = None, trajectory: 
         y += row
     y += 4
     draw.rectangle((x, y + 1, x + 11, y + 11), outline=_EGO, width=2)
-    draw.text((x + 18, y), "ego", fill=(0, 0, 0), font=font)
+    draw.line((x + 6, y + 9, x + 6, y + 4), fill=_EGO)
+    draw.line((x + 4, y + 6, x + 6, y + 4, x + 8, y + 6), fill=_EGO)
+    draw.text((x + 18, y), "ego, heading up (forward)", fill=(0, 0, 0), font=font)
     y += row
     draw.line((x, y + 6, x + 11, y + 6), fill=_PATH, width=2)
     draw.rectangle((x + 4, y + 4, x + 7, y + 8), fill=_WAYPOINT)

@@ -15,7 +15,7 @@ from ..deps import DeadlineDep, EngineDep, RuntimeDep, read_msgpack_body
 from ..errors import ApiError
 from ..openapi import INFER_BODY, msgpack_response
 from .answer import usage
-from .scenes import register_scene
+from .scenes import register_scene, scene_command
 
 router = APIRouter(prefix="/v1", tags=["inference"])
 
@@ -50,6 +50,7 @@ async def infer(request: Request, runtime: RuntimeDep, engine: EngineDep, deadli
     include_flow = _field(body, "flow", bool, True)
     samples = _field(body, "samples", int, 1, lambda n: 1 <= n <= 64, "must be an integer in 1…64")
     seed = _field(body, "seed", int, None, lambda n: 0 <= n < 2**63, "must be a non-negative integer")
+    plan_seed = 0 if seed is None else seed  # as GET …/trajectory: the same plan every call unless a seed is given
     try:
         params = SamplingParams(
             max_new_tokens=_field(body, "max_new_tokens", int, 64),
@@ -67,7 +68,7 @@ async def infer(request: Request, runtime: RuntimeDep, engine: EngineDep, deadli
         # The scene is one field of this body: say so, rather than blame the whole body.
         raise WireError("scene" if exc.field == "body" else f"scene.{exc.field}", exc.reason) from exc
     # All heads and the answer start from the same prefix forward (deduplicated by the engine).
-    work = [engine.occupancy(sid, deadline), engine.trajectory(sid, samples, seed, deadline)]
+    work = [engine.occupancy(sid, deadline), engine.trajectory(sid, samples, plan_seed, deadline)]
     if question is not None:
         work.append(engine.answer(sid, question, params, deadline))
     results = await asyncio.gather(*work)
@@ -78,7 +79,8 @@ async def infer(request: Request, runtime: RuntimeDep, engine: EngineDep, deadli
         "format": INFER_FORMAT,
         "scene_id": sid,
         "occupancy": occupancy,
-        "trajectory": Trajectory(waypoints=waypoints[0], samples=waypoints if samples > 1 else None).to_json(),
+        "trajectory": Trajectory(waypoints=waypoints[0], command=scene_command(engine, sid),
+                                 samples=waypoints if samples > 1 else None).to_json(),
     }
     if question is not None:
         result = results[2]

@@ -85,7 +85,7 @@ class ChatCompletionRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    model: str | None = Field(None, description="the served model's id (GET /v1/models); omitted means that one")
+    model: str | None = Field(None, description="any name: one model is served (GET /v1/models gives its id)")
     messages: list[ChatMessage] = Field(min_length=1)
     scene_id: str | None = Field(None, min_length=1, description="the scene, unless a content part names it")
     max_tokens: int | None = Field(None, description="older name of max_completion_tokens")
@@ -169,10 +169,9 @@ def model_entry(runtime) -> dict:
 
 
 def served_model(runtime, requested: str | None) -> str:
-    served = model_card(runtime)["id"]
-    if requested is not None and requested != served:
-        raise ApiError(404, "model_not_found", f"model: {requested!r} is not served here; GET /v1/models lists {served!r}")
-    return served
+    """The served model's id. One model is served, so any name asks for it, as vLLM does with one model
+    (Hugging Face's InferenceClient sends "dummy"); the answer names the model that answered."""
+    return model_card(runtime)["id"]
 
 
 def finish_reason(result: GenerationResult) -> str:

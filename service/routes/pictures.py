@@ -9,7 +9,7 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, Query, Request, Response
 
-from drivepi.model.world.render import Z_MAX, Z_MIN, bev_picture, encode_png, height_levels
+from drivepi.model.world.render import DEFAULT_Z_MIN, Z_MAX, Z_MIN, bev_picture, encode_png, height_levels
 
 from ..deps import DeadlineDep, EngineDep
 from ..errors import ApiError
@@ -26,7 +26,8 @@ def render_bev_png(labels: np.ndarray, flow: np.ndarray, trajectory: np.ndarray,
             responses=image_response("bird's-eye view of the predicted occupancy", "image/png"))
 async def get_bev(
     sid: str, request: Request, engine: EngineDep, deadline: DeadlineDep,
-    z_min: Annotated[float, Query(ge=Z_MIN, lt=Z_MAX, description="lowest height shown, metres (ego frame)")] = Z_MIN,
+    z_min: Annotated[float, Query(ge=Z_MIN, lt=Z_MAX, description="lowest height shown, metres (ego frame); the "
+                                  "default 0.2 starts above the ground layer, -1 adds the ground")] = DEFAULT_Z_MIN,
     z_max: Annotated[float, Query(gt=Z_MIN, le=Z_MAX, description="highest height shown, metres")] = Z_MAX,
     seed: Annotated[int, Query(ge=0, lt=2**63, description="seed of the trajectory sample drawn")] = 0,
 ) -> Response:

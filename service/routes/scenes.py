@@ -157,13 +157,18 @@ async def get_occupancy(
 async def get_trajectory(
     sid: str, request: Request, engine: EngineDep, deadline: DeadlineDep,
     samples: Annotated[int, Query(ge=1, le=64, description="trajectory samples to draw")] = 1,
-    seed: Annotated[int | None, Query(ge=0, lt=2**63, description="makes the samples reproducible")] = None,
+    seed: Annotated[int, Query(ge=0, lt=2**63, description="seed of the samples: 0, the default, is the plan "
+                                                           "bev.png draws; another seed gives alternatives")] = 0,
 ) -> dict:
     started = time.perf_counter()
     waypoints = await engine.trajectory(sid, samples, seed, deadline)
     request.state.inference_s = time.perf_counter() - started
-    entry = engine.entry(sid)
-    command_index = int(entry.batch.command[0])
-    command = COMMANDS[command_index] if command_index < len(COMMANDS) else None
-    trajectory = Trajectory(waypoints=waypoints[0], command=command, samples=waypoints if samples > 1 else None)
+    trajectory = Trajectory(waypoints=waypoints[0], command=scene_command(engine, sid),
+                            samples=waypoints if samples > 1 else None)
     return trajectory.to_json()
+
+
+def scene_command(engine, sid: str) -> str | None:
+    """The navigation command the scene was uploaded with (None when it had no ego status)."""
+    command_index = int(engine.entry(sid).batch.command[0])
+    return COMMANDS[command_index] if command_index < len(COMMANDS) else None

@@ -30,6 +30,12 @@ async def readyz(runtime: RuntimeDep) -> JSONResponse:
     return JSONResponse({"status": "ready" if ready else runtime.phase}, status_code=200 if ready else 503)
 
 
+@router.get("/health")
+async def health(runtime: RuntimeDep) -> JSONResponse:
+    """As vLLM's and TGI's ``/health``: 200 when the model can serve requests, else 503 (same as /readyz)."""
+    return await readyz(runtime)
+
+
 @router.get("/metrics", response_class=Response, responses={
     200: {"description": "Prometheus text format", "content": {"text/plain": {"schema": {"type": "string"}}}}})
 async def metrics(runtime: RuntimeDep) -> Response:

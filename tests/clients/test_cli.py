@@ -15,12 +15,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from support import NUSCENES_SAMPLE, ServerProcess, lidar_scene
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))  # the shared server helpers live there
-from conftest_server import NUSCENES_SAMPLE, ServerProcess, lidar_scene  # noqa: E402
-
-from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, decode_scene, encode_scene, image_size  # noqa: E402
-from drivepi.service.cli import main  # noqa: E402
+from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, decode_scene, encode_scene, image_size
+from drivepi.service.cli import main
 
 KEY = "test-cli-key"
 QUESTION = "What is the safe action of the ego car?"

@@ -1,50 +1,26 @@
-"""The Python clients against a real server: typed results, streaming, re-upload on 404, retries on 429."""
+"""The Python clients against a real server: typed results, streaming, recovering lost scenes (uploads and
+world scenes) on 404, retries on 429, and the same verbs sync and async."""
 
 from __future__ import annotations
 
 import asyncio
-import socket
-import subprocess
-import sys
-import time
+import inspect
 
 import httpx
 import numpy as np
 import pytest
+from support import ServerProcess, free_port
 
-from drivepi.clients.client import AsyncClient, Client, DrivePIError
+from drivepi.clients import AsyncClient, Client, DrivePIError
 from drivepi.clients.wire import GRID_SHAPE, Ego, Scene, encode_scene, scene_id
 
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+QUESTION = "What is the safe action of the ego car?"
 
 
 @pytest.fixture(scope="module")
 def server_url():
-    port = _free_port()
-    process = subprocess.Popen(
-        [sys.executable, "-m", "drivepi.service", "--port", str(port), "--no-warmup", "--log-level", "warning",
-         "--max-running", "1", "--max-queue", "1"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    else:
-        process.kill()
-        pytest.fail("server did not become ready")
-    yield url
-    process.terminate()
-    process.wait(timeout=30)
+    with ServerProcess("--no-warmup", "--max-running", "1", "--max-queue", "1") as server:
+        yield server.url
 
 
 def _scene(seed: int) -> Scene:
@@ -60,7 +36,7 @@ def test_client_session(server_url):
         sid = client.upload_scene(scene)
         assert sid == scene_id(encode_scene(scene))
         text = client.answer(sid, "What is the safe action of the ego car?", max_new_tokens=4)
-        tokens = list(client.answer(sid, "What is the safe action of the ego car?", stream=True, max_new_tokens=4))
+        tokens = list(client.stream_answer(sid, "What is the safe action of the ego car?", max_new_tokens=4))
         assert "".join(tokens) == text  # greedy: the stream spells the same answer
         occupancy = client.occupancy(sid)
         assert occupancy.labels.shape == GRID_SHAPE and occupancy.flow.shape == (*GRID_SHAPE, 2)
@@ -86,12 +62,44 @@ def test_reupload_on_404(server_url):
         assert error.value.status == 404 and error.value.type == "scene_not_found"
 
 
-def test_infer_one_round_trip(server_url):
+def test_infer_one_round_trip_agrees_with_the_separate_routes(server_url):
     with Client(server_url) as client:
         result = client.infer(_scene(2), "What is the safe action of the ego car?", max_new_tokens=3)
+        trajectory = client.trajectory(result.scene_id)
     assert result.occupancy.labels.shape == GRID_SHAPE
-    assert result.trajectory.waypoints.shape == (6, 2)
     assert result.answer is not None and result.answer.usage["completion_tokens"] <= 3
+    # The same plan and the same command as GET …/trajectory (both default to the plan of seed 0).
+    assert result.trajectory.command == trajectory.command == "straight"
+    assert np.allclose(result.trajectory.waypoints, trajectory.waypoints)
+
+
+def test_world_scene_and_chat_recover_a_lost_scene(server_url):
+    with Client(server_url) as client:
+        sid = client.world_scene(seed=21)
+        first = client.answer(sid, QUESTION, max_new_tokens=4)
+        assert httpx.delete(f"{server_url}/v1/scenes/{sid}").status_code == 204
+        assert client.answer(sid, QUESTION, max_new_tokens=4) == first  # generated again from its seed
+        assert httpx.delete(f"{server_url}/v1/scenes/{sid}").status_code == 204
+        reply = client.chat(sid, QUESTION, max_tokens=4)  # the OpenAI route recovers the same way
+        assert reply["object"] == "chat.completion" and reply["choices"][0]["message"]["content"] == first
+        with pytest.raises(DrivePIError) as error:
+            client.chat("0" * 64, QUESTION)  # a scene this client never made: a real 404
+        assert error.value.status == 404 and error.value.type == "scene_not_found"
+
+
+def test_sync_and_async_clients_have_the_same_verbs():
+    def verbs(cls) -> set[str]:
+        return {name for name, _ in inspect.getmembers(cls, inspect.isfunction) if not name.startswith("_")}
+
+    assert verbs(Client) == verbs(AsyncClient)
+    assert {"answer", "stream_answer", "chat", "world_scene", "wait_ready"} <= verbs(Client)
+
+
+def test_wait_ready_waits_for_a_server_and_gives_up_on_none(server_url):
+    with Client(server_url) as client:
+        assert client.wait_ready(timeout=5) is client
+    with Client(f"http://127.0.0.1:{free_port()}") as nobody, pytest.raises(TimeoutError, match="not ready"):
+        nobody.wait_ready(timeout=0.5)
 
 
 def test_async_client_retries_429(server_url):

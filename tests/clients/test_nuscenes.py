@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import NUSCENES_SAMPLE
 
 from drivepi.clients.nuscenes import (
     NuScenesError,
@@ -26,7 +27,7 @@ from drivepi.clients.nuscenes import (
 from drivepi.clients.wire import CAMERA_NAMES, decode_scene, encode_scene
 from drivepi.service.cli import main as cli_main
 
-SAMPLE = Path("/work/shared/data/nuscenes-sample")
+SAMPLE = NUSCENES_SAMPLE
 SAMPLE_TOKEN = "ca9a282c9e77460f8360f564131a8af5"
 SCENE_NAME = "scene-0103"
 SWEEP_DT = 0.05  # LIDAR_TOP spins at 20 Hz

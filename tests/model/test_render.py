@@ -18,6 +18,8 @@ from drivepi.model.world.render import (
     height_levels,
 )
 
+TRAJECTORY = (0, 0, 255)
+
 ROAD, TRUCK, TREE, CAR, BARRIER = (CLASSES.index(name) for name in
                                    ("driveable_surface", "truck", "vegetation", "car", "barrier"))
 CELL = (150, 100)  # 20.2 m ahead, 0.2 m left: far from the ego box
@@ -89,8 +91,36 @@ def test_picture_adds_a_legend_and_encodes_as_png(grid):
     legend = picture[:, 600:].reshape(-1, 3)
     for label in (CAR, TRUCK, TREE, ROAD):  # every class has its swatch
         assert (legend == CLASS_COLORS[label]).all(axis=-1).sum() >= 80, CLASSES[label]
-    # The trajectory is drawn: red pixels ahead of the ego, none behind.
-    red = (picture[:, :600] == (230, 0, 0)).all(axis=-1)
-    assert red[:300].sum() > 100 and red[320:].sum() == 0
+    # The trajectory is drawn: blue pixels ahead of the ego, none behind.
+    blue = (picture[:, :600] == TRAJECTORY).all(axis=-1)
+    assert blue[:300].sum() > 60 and blue[320:].sum() == 0
     decoded = Image.open(io.BytesIO(encode_png(picture)))
     assert decoded.format == "PNG" and (np.asarray(decoded) == picture).all()
+
+
+def test_the_palette_is_occ3d_and_the_trajectory_has_a_colour_of_its_own():
+    """The colours occupancy papers draw nuScenes occupancy in (Occ3D, SurroundOcc, FlashOcc), by class."""
+    expected = {"car": (0, 150, 245), "truck": (160, 32, 240), "pedestrian": (255, 0, 0), "bus": (255, 255, 0),
+                "driveable_surface": (255, 0, 255), "sidewalk": (75, 0, 75), "vegetation": (0, 175, 0),
+                "manmade": (230, 230, 250), "free": (255, 255, 255)}
+    for name, colour in expected.items():
+        assert tuple(CLASS_COLORS[CLASSES.index(name)]) == colour, name
+    assert len({tuple(colour) for colour in CLASS_COLORS}) == len(CLASSES)  # no two classes look alike
+    distances = np.linalg.norm(CLASS_COLORS.astype(float) - TRAJECTORY, axis=1)
+    assert distances.min() > 100  # nothing in the grid can be taken for the plan
+
+
+def test_the_ego_has_a_forward_arrow():
+    """Without a trajectory, the ego box still says which way is forward: an arrow pointing up."""
+    empty = np.full(GRID_SHAPE, FREE_LABEL, dtype=np.uint8)
+    image = bev_image(empty, scale=3)
+    dark = (image == (20, 20, 20)).all(axis=-1)  # (600, 600) the ego's ink
+    rows, cols = np.nonzero(dark[270:310, 290:310])
+    centre = cols.mean()
+    inside = dark[270:310, 296:304]  # the box's middle column band: only the arrow is drawn there
+    shaft = np.nonzero(inside.any(axis=1))[0]
+    assert len(shaft) > 6, "no arrow inside the ego box"
+    # The head (widest ink between the box's sides) is at the top end of the shaft: forward is up.
+    widths = [dark[270 + r, 292:308].sum() for r in shaft]
+    assert np.argmax(widths) < len(widths) / 2, widths
+    assert abs(centre - 10) < 2

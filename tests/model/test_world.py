@@ -14,10 +14,9 @@ from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, MOVABLE_CLASSE
 from drivepi.model import prompts
 from drivepi.model.world import AgentSpec, CameraConfig, LidarConfig, WorldConfig, generate_scene
 from drivepi.model.world.builder import build_world
-from drivepi.model.world.cameras import camera_rig
+from drivepi.model.world.cameras import CAMERA_CLASS_COLORS, camera_rig
 from drivepi.model.world.ego import COMMAND_LATERAL, STOP_ACTION, STOP_DISTANCE
 from drivepi.model.world.geometry import Boxes, footprint_corners, footprints_overlap
-from drivepi.model.world.render import CLASS_COLORS
 
 SEEDS = (0, 1, 2, 3)
 
@@ -241,7 +240,7 @@ def test_car_in_front_of_the_ego_appears_in_cam_front():
     in_camera = np.linalg.inv(front.cam_to_ego) @ centre
     u, v, w = front.intrinsics @ in_camera[:3]
     patch = image[int(v / w) - 3 : int(v / w) + 4, int(u / w) - 3 : int(u / w) + 4].reshape(-1, 3).mean(axis=0)
-    car = CLASS_COLORS[CLASSES.index("car")].astype(float)
+    car = CAMERA_CLASS_COLORS[CLASSES.index("car")].astype(float)  # the cameras' paint, not the BEV palette
     cosine = patch @ car / (np.linalg.norm(patch) * np.linalg.norm(car))
     assert cosine > 0.97, patch
     assert CLASSES.index("car") in truth.box_labels[np.linalg.norm(truth.boxes[:, :2] - [9.0, 0.0], axis=1) < 0.1]

@@ -20,9 +20,9 @@ from collections import Counter
 import msgpack
 import pytest
 import schemathesis
-from conftest_server import MSGPACK, ServerProcess, lidar_scene, metrics
 from schemathesis.core.failures import AcceptedNegativeData
 from schemathesis.specs.openapi.checks import negative_data_rejection
+from support import MSGPACK, ServerProcess, lidar_scene, metrics
 
 from drivepi.clients.wire import encode_scene
 from drivepi.service.app import create_app

@@ -15,8 +15,8 @@ import time
 import httpx
 import numpy as np
 import pytest
-from conftest_server import MSGPACK, ServerProcess, lidar_scene, metric, metrics, upload, wait_for
 from reliability_support import QUESTION
+from support import MSGPACK, ServerProcess, lidar_scene, metric, metrics, upload, wait_for
 
 from drivepi.clients.wire import encode_scene
 

@@ -14,8 +14,8 @@ import threading
 import numpy as np
 import pytest
 import torch
-from conftest_server import lidar_scene, wait_for
 from reliability_support import asgi_client, run
+from support import lidar_scene, wait_for
 
 from drivepi.model.generation import SamplingParams
 from drivepi.service.engine import BatchFailed, Engine, EngineConfig, EngineError

@@ -15,7 +15,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from conftest_server import MSGPACK, ServerProcess, error_of, lidar_scene, upload
+from support import MSGPACK, ServerProcess, error_of, lidar_scene, upload
 
 from drivepi.clients.wire import encode_scene
 

@@ -19,8 +19,8 @@ from collections import Counter
 import httpx
 import numpy as np
 import pytest
-from conftest_server import MSGPACK, ServerProcess, lidar_scene, metric, metrics, upload, wait_for
 from reliability_support import QUESTION, asgi_client, run
+from support import MSGPACK, ServerProcess, lidar_scene, metric, metrics, upload, wait_for
 
 from drivepi.clients.wire import encode_scene, scene_id
 from drivepi.service.routes import scenes

@@ -18,7 +18,8 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
-from conftest_server import (
+from reliability_support import QUESTION, asgi_client, run
+from support import (
     MSGPACK,
     ServerProcess,
     error_of,
@@ -29,7 +30,6 @@ from conftest_server import (
     upload,
     wait_for,
 )
-from reliability_support import QUESTION, asgi_client, run
 
 from drivepi.clients.wire import GRID_SHAPE, decode_occupancy, encode_scene
 

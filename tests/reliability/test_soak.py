@@ -24,7 +24,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from conftest_server import ServerProcess, metric, metrics
+from support import ServerProcess, metric, metrics
 
 pytestmark = [pytest.mark.reliability, pytest.mark.slow]
 

@@ -15,8 +15,9 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
-from conftest_server import (
+from support import (
     MSGPACK,
+    NUSCENES_SAMPLE,
     ServerProcess,
     error_of,
     lidar_scene,
@@ -164,7 +165,7 @@ def test_infer_one_shot(client):
 def test_real_nuscenes_frame(client):
     scene = nuscenes_scene()
     if scene is None:
-        pytest.skip("the nuScenes sample is not at /work/shared/data/nuscenes-sample")
+        pytest.skip(f"the nuScenes sample is not at {NUSCENES_SAMPLE} (set DRIVEPI_NUSCENES_SAMPLE)")
     sid = upload(client, scene)
     status = client.get(f"/v1/scenes/{sid}").json()
     assert status["num_cameras"] == 6 and status["num_points"] == len(scene.lidar_points)

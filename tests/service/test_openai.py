@@ -11,7 +11,7 @@ import json
 import httpx
 import openai
 import pytest
-from conftest_server import ServerProcess, error_of, lidar_scene, upload
+from support import ServerProcess, error_of, lidar_scene, upload
 
 KEY = "test-openai-key"
 AUTH = {"Authorization": f"Bearer {KEY}"}
@@ -141,7 +141,9 @@ def test_bad_requests_name_the_field(http, scene):
         {"type": "scene", "scene_id": other}, {"type": "text", "text": QUESTION}]}]), 422, other)
     assert error_of(post(scene_id=other), 404)["type"] == "scene_not_found"
     assert error_of(post(scene_id=other, stream=True), 404)["type"] == "scene_not_found"  # before the stream starts
-    assert error_of(post(scene_id=scene, model="gpt-4o"), 404, "model")["type"] == "model_not_found"
+    # One model is served, so any name asks for it (Hugging Face's InferenceClient sends "dummy"), as in vLLM.
+    reply = post(scene_id=scene, model="dummy", max_tokens=1)
+    assert reply.status_code == 200 and reply.json()["model"] == "drivepi-tiny"
 
 
 def test_openai_package_sees_our_errors(server, scene, model_id):

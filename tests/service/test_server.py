@@ -8,7 +8,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
-from conftest_server import (
+from support import (
     MSGPACK,
     ServerProcess,
     error_of,

@@ -18,12 +18,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from conftest_server import ServerProcess, error_of, lidar_scene, upload
 from PIL import Image
+from support import ServerProcess, error_of, lidar_scene, upload
 
 from drivepi.clients.wire import Camera, decode_occupancy, encode_scene
 from drivepi.model.world import generate_scene
-from drivepi.model.world.render import LEGEND_WIDTH, bev_image
+from drivepi.model.world.render import DEFAULT_Z_MIN, LEGEND_WIDTH, Z_MIN, bev_image
 
 try:
     from playwright import sync_api
@@ -34,6 +34,7 @@ CHROMIUM = Path("/usr/bin/chromium")
 API_KEY = "viewer-test-key"
 SEED = 3
 VIEWPORT = {"width": 1280, "height": 720}
+NARROW = {"width": 420, "height": 860}  # a phone held upright
 # The docs' screenshot is refreshed only on request (DRIVEPI_UPDATE_SCREENSHOT=1), so a test run leaves the
 # tree clean; otherwise the screenshot is taken and checked in a temporary folder.
 DOCS_SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "viewer.png"
@@ -110,9 +111,10 @@ def test_bev_png_draws_the_predicted_occupancy_and_trajectory(client, world_scen
     sid, _scene = world_scene
     occupancy = decode_occupancy(client.get(f"/v1/scenes/{sid}/occupancy", params={"encoding": "dense"}).content)
     trajectory = np.array(client.get(f"/v1/scenes/{sid}/trajectory", params={"seed": 0}).json()["waypoints"])
-    for band in ({}, {"z_min": 0.2}, {"z_min": -0.2, "z_max": 0.2}):
+    for band in ({}, {"z_min": Z_MIN}, {"z_min": -0.2, "z_max": 0.2}):
         picture = png(client.get(f"/v1/scenes/{sid}/bev.png", params=band))
-        expected = bev_image(occupancy.labels, occupancy.flow, trajectory, **band)
+        # By default the band starts above the ground layer; the plan drawn is the trajectory route's default.
+        expected = bev_image(occupancy.labels, occupancy.flow, trajectory, **{"z_min": DEFAULT_Z_MIN, **band})
         # The JSON trajectory is rounded to 0.1 mm, which can move a line by a pixel: compare nearly all pixels.
         assert (picture[:, :600] == expected).all(axis=-1).mean() > 0.995, band
         legend = picture[:, 600:]
@@ -232,18 +234,52 @@ def test_a_generated_scene_shows_its_bev_and_six_cameras(page):
     front = next(cam for cam in scene.cameras if cam.name == "CAM_FRONT")
     assert image_of(page, "#cameras img[alt=CAM_FRONT]").size == Image.open(io.BytesIO(front.image)).size
 
+    sync_api.expect(page.locator("#bev")).to_have_attribute("data-band", "0.2,5.4")  # the API's default band
+    above = image_of(page, "#bev")
+    assert above.format == "PNG" and above.size == (790, 600)
+    # The height slicer: moving "lowest" down to the grid's bottom asks for a picture with the ground.
+    slide(page, "#z-min", -1)
+    sync_api.expect(page.locator("#z-min-value")).to_have_text("-1.0 m")
+    sync_api.expect(page.locator("#bev")).to_have_attribute("data-band", "-1,5.4")
     full = image_of(page, "#bev")
-    assert full.format == "PNG" and full.size == (790, 600)
-    # The height slicer: moving "lowest" above the ground asks for a new picture of that band.
-    slide(page, "#z-min", 0.2)
-    sync_api.expect(page.locator("#z-min-value")).to_have_text("0.2 m")
-    sync_api.expect(page.locator("#bev")).to_have_attribute("data-band", "0.2,5.4")
-    sliced = image_of(page, "#bev")
-    assert sliced.size == (790, 600) and np.asarray(sliced).tobytes() != np.asarray(full).tobytes()
+    assert full.size == (790, 600) and np.asarray(full).tobytes() != np.asarray(above).tobytes()
     # "highest" moved below "lowest" pushes it down: the band stays one voxel or more (here the ground layer).
+    slide(page, "#z-min", 1.0)
     slide(page, "#z-max", 0.2)
     sync_api.expect(page.locator("#bev")).to_have_attribute("data-band", "-0.2,0.2")
     sync_api.expect(page.locator("#error")).to_be_hidden()
+
+
+def test_before_any_scene_the_page_shows_no_picture_and_fits_a_phone(browser, server):
+    context = browser.new_context(viewport=NARROW)
+    page = context.new_page()
+    page.set_default_timeout(60_000)
+    try:
+        page.goto(server.url + "/")
+        open_viewer(page)
+        # No broken-image icon: the BEV is hidden until there is a scene, and the page says why.
+        sync_api.expect(page.locator("#bev")).to_be_hidden()
+        sync_api.expect(page.locator("#bev-status")).to_have_text("No scene yet.")
+        assert_fits(page)
+        generate(page)
+        sync_api.expect(page.locator("#scene-info")).to_contain_text("(seed 3)")
+        sync_api.expect(page.locator("#bev")).to_be_visible()
+        assert_fits(page)
+        # One column: the picture is under the chat, as wide as the page allows.
+        bev, chat = page.locator("#bev").bounding_box(), page.locator("#ask-form").bounding_box()
+        assert bev["y"] > chat["y"] and bev["width"] > NARROW["width"] * 0.8
+    finally:
+        context.close()
+
+
+def assert_fits(page) -> None:
+    """Nothing sticks out to the right of a narrow window (no sideways scrolling)."""
+    width = page.evaluate("document.documentElement.scrollWidth")
+    assert width <= NARROW["width"], f"the page is {width} px wide in a {NARROW['width']} px window"
+    overflowing = page.evaluate("""(limit) => [...document.querySelectorAll('body *')]
+        .filter((el) => el.getClientRects().length && el.getBoundingClientRect().right > limit + 0.5)
+        .map((el) => el.id || el.tagName)""", NARROW["width"])
+    assert not overflowing, overflowing
 
 
 def test_an_uploaded_scene_file_is_stored_and_drawn(page, tmp_path):
