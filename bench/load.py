@@ -28,10 +28,7 @@ import asyncio
 import json
 import os
 import platform
-import socket
-import subprocess
 import sys
-import tempfile
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
@@ -41,6 +38,9 @@ import httpx
 import numpy as np
 
 from drivepi.clients.wire import Scene, encode_scene
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the one server spawner (tests/support)
+from support.server import ServerProcess  # noqa: E402
 
 QUESTIONS = (
     "What is the safe action of the ego car?",
@@ -307,45 +307,6 @@ async def run_load(client: httpx.AsyncClient, workload: Workload, *, num_request
 # ------------------------------------------------------------------------------------------ a server
 
 
-class SpawnedServer:
-    """``python -m drivepi.service`` on a free loopback port, for ``--spawn``."""
-
-    def __init__(self, args: list[str], threads: int | None = None) -> None:
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
-        self.url = f"http://127.0.0.1:{port}"
-        self.log = tempfile.NamedTemporaryFile("w+b", prefix="drivepi-load-", suffix=".log", delete=False)
-        env = {k: v for k, v in os.environ.items() if not k.startswith("DRIVEPI_")}
-        if threads:
-            env["OMP_NUM_THREADS"] = str(threads)  # torch's intra-op threads
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "drivepi.service", "--host", "127.0.0.1", "--port", str(port),
-             "--log-level", "warning", *args], stdout=self.log, stderr=subprocess.STDOUT, env=env)
-
-    def wait_ready(self, timeout: float = 180) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise SystemExit(f"server exited with {self.process.returncode}; log: {self.log.name}")
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.25)
-        raise SystemExit(f"server not ready after {timeout:.0f} s; log: {self.log.name}")
-
-    def stop(self) -> int:
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-        return self.process.wait()
-
-
 def rss_mb(pid: int) -> float | None:
     """Resident set size of a local process (Linux), for soak runs."""
     try:
@@ -505,7 +466,7 @@ def main(argv: list[str] | None = None) -> None:
         note += f" · server OMP_NUM_THREADS={args.server_threads or os.environ.get('OMP_NUM_THREADS', 'unset')}"
     server = None
     if args.spawn:
-        server = SpawnedServer(["--device", "cpu", *args.server_arg], args.server_threads)
+        server = ServerProcess(*args.server_arg, threads=args.server_threads)
         server.wait_ready()
     try:
         runs = asyncio.run(main_async(args, server.url if server else args.url))
@@ -514,7 +475,7 @@ def main(argv: list[str] | None = None) -> None:
             note += f" · server RSS {rss:.0f} MB after the runs" if rss else ""
     finally:
         if server is not None:
-            server.stop()
+            server.stop(graceful=True, timeout=60)
     if args.json:
         args.json.write_text(json.dumps([{"rate": rate, "summary": summary, "results": [asdict(r) for r in results]}
                                          for rate, summary, results in runs], indent=1))

@@ -21,7 +21,6 @@ import os
 import pwd
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -33,54 +32,13 @@ from pathlib import Path
 import httpx
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tests"))  # the one server spawner, shared with the tests and the load bench
+from support.server import ServerProcess, free_port  # noqa: E402
+
+Replica = ServerProcess  # one replica: its url, address (as nginx names it), kill(), stop(), rss_mib(), log()
 AFFINITY_CONF = ROOT / "deploy" / "nginx" / "scene-affinity.conf"
 NGINX = "/usr/sbin/nginx"
 UPSTREAM_HEADER = "X-DrivePI-Upstream"  # which replica(s) nginx tried, for people and tests
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-@dataclass
-class Replica:
-    port: int
-    process: subprocess.Popen
-    log: Path
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    @property
-    def address(self) -> str:
-        """How nginx names this replica in ``$upstream_addr``."""
-        return f"127.0.0.1:{self.port}"
-
-    def alive(self) -> bool:
-        return self.process.poll() is None
-
-    def rss_mib(self) -> float:
-        with open(f"/proc/{self.process.pid}/status") as status:
-            line = next(line for line in status if line.startswith("VmRSS:"))
-        return int(line.split()[1]) / 1024
-
-    def kill(self) -> None:
-        """SIGKILL: a crash, not a drain (the drain on SIGTERM is tested in tests/service/test_server.py)."""
-        if self.alive():
-            self.process.kill()
-            self.process.wait()
-
-    def stop(self) -> None:
-        if self.alive():
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
 
 
 def nginx_config(listen_port: int, upstreams: list[str], workdir: Path) -> str:
@@ -184,30 +142,10 @@ class LocalCluster:
         return self
 
     def _start_replica(self) -> Replica:
-        port = free_port()
-        log = self.workdir / f"replica-{port}.log"
-        env = {k: v for k, v in os.environ.items() if not k.startswith("DRIVEPI_")}  # flags only
-        env.update(PYTHONUNBUFFERED="1", OMP_NUM_THREADS=str(self.threads))
-        with open(log, "wb") as out:
-            process = subprocess.Popen(
-                [sys.executable, "-m", "drivepi.service", "--host", "127.0.0.1", "--port", str(port),
-                 "--device", "cpu", "--log-level", "warning", *self.serve_args],
-                stdout=out, stderr=subprocess.STDOUT, env=env, cwd=ROOT,
-            )
-        return Replica(port, process, log)
+        return ServerProcess(*self.serve_args, threads=self.threads, log_dir=self.workdir, cwd=ROOT)
 
     def _wait_ready(self, replica: Replica, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if not replica.alive():
-                raise RuntimeError(f"replica on {replica.port} exited:\n{replica.log.read_text()[-3000:]}")
-            try:
-                if httpx.get(f"{replica.url}/readyz", timeout=2).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError(f"replica on {replica.port} not ready after {timeout:.0f} s:\n{replica.log.read_text()[-3000:]}")
+        replica.wait_ready(timeout)
 
     def _wait_nginx(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
@@ -239,7 +177,7 @@ class LocalCluster:
                 self._nginx.kill()
                 self._nginx.wait()
         with ThreadPoolExecutor(max(1, len(self.replicas))) as pool:
-            list(pool.map(Replica.stop, self.replicas))
+            list(pool.map(lambda replica: replica.stop(graceful=True, timeout=20), self.replicas))
         if self.workdir is not None:
             shutil.rmtree(self.workdir, ignore_errors=True)
 

@@ -18,7 +18,7 @@ import httpx
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from drivepi.clients.client import SCENE_ID_HEADER, Client
+from drivepi.clients import SCENE_ID_HEADER, Client
 from drivepi.clients.wire import encode_scene, scene_id
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "deploy" / "local"))
@@ -28,6 +28,7 @@ pytestmark = pytest.mark.skipif(not Path(NGINX).is_file(), reason="nginx is not 
 
 QUESTION = "What is the safe action of the ego car?"
 ASKED = 4
+WORLD_SEED = 12
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +92,30 @@ def test_questions_about_one_scene_hit_one_replicas_cache(cluster, scene_body):
     assert gained[other] == {"hits": 0, "misses": 0, "scenes": 0}
     with httpx.Client(base_url=cluster.url, timeout=10) as http:
         assert cluster.replica_at(upstream(http.get(f"/v1/scenes/{sid}"))) is cluster.replicas[owner]
+
+
+def test_world_scenes_and_chat_are_recovered_on_the_replica_that_lacks_them(cluster):
+    """A world scene is made on whichever replica its POST reaches, and a chat request names its scene in the
+    body, where nginx does not look. The client makes the scene again from its seed on the replica its id
+    routes to, and sends chat requests with X-DrivePI-Scene-Id, so both end where the scene's questions go."""
+    with Client(cluster.url) as client, httpx.Client(timeout=10) as http:
+        sid = client.world_scene(seed=WORLD_SEED)
+        owner = cluster.replica_at(upstream(http.get(f"{cluster.url}/v1/scenes/{sid}")))
+        other = next(replica for replica in cluster.replicas if replica is not owner)
+        http.delete(f"{owner.url}/v1/scenes/{sid}")  # wherever it was made, the owner now lacks it
+        before = [cache_counters(replica) for replica in (owner, other)]
+        answer = client.answer(sid, QUESTION, max_new_tokens=8)  # 404 on the owner → made again there → answer
+        assert http.get(f"{owner.url}/v1/scenes/{sid}").status_code == 200
+        chat = client.chat(sid, QUESTION, max_tokens=8)
+        assert chat["choices"][0]["message"]["content"] == answer
+        http.delete(f"{owner.url}/v1/scenes/{sid}")
+        again = client.chat(sid, QUESTION, max_tokens=8)  # the chat itself recovers the lost scene
+        assert again["choices"][0]["message"]["content"] == answer
+        after = [cache_counters(replica) for replica in (owner, other)]
+    gained_owner, gained_other = ({key: a[key] - b[key] for key in a} for a, b in zip(after, before))
+    assert gained_owner["hits"] >= 1  # the first chat found the scene the answer had put back
+    # Nothing of this reached the other replica: not the re-creations, not the chat requests.
+    assert gained_other == {"hits": 0, "misses": 0, "scenes": 0}
 
 
 def test_killing_the_owner_keeps_answers_coming_from_the_survivor(cluster, scene_body):

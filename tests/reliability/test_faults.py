@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 from reliability_support import asgi_client, run
-from support import lidar_scene, wait_for
+from support import lidar_scene, until, wait_for
 
 from drivepi.model.generation import SamplingParams
 from drivepi.service.engine import BatchFailed, Engine, EngineConfig, EngineError
@@ -212,7 +212,7 @@ def test_a_crashed_worker_turns_livez_and_readyz_to_503(app_runtime):
 
             runtime.engine.step = crash  # the loop calls self.step(): the worker dies on its next round
             during = await client.post(f"/v1/scenes/{sid}/answer", json={"question": QUESTIONS[0], "max_new_tokens": 2})
-            await asyncio.sleep(0.2)
+            assert await until(lambda: not runtime.engine.is_alive)
             after = await probes(client)
             refused = await client.get(f"/v1/scenes/{sid}/trajectory")
             live_body = (await client.get("/livez")).json()
@@ -233,10 +233,11 @@ def test_a_hung_worker_turns_livez_to_503_until_its_step_ends(app_runtime, model
     runtime.engine.stop()
     runtime.engine = Engine(model, EngineConfig(max_batch_wait_ms=0, stall_timeout_s=0.3), observer=runtime.metrics)
     runtime.engine.start()
-    release = threading.Event()
+    release, entered = threading.Event(), threading.Event()
     prefill = runtime.engine.runner.prefill
 
     def hung_prefill(items):
+        entered.set()
         release.wait(30)  # a deadlocked kernel, a stuck device, …
         return prefill(items)
 
@@ -247,9 +248,9 @@ def test_a_hung_worker_turns_livez_to_503_until_its_step_ends(app_runtime, model
     async def main():
         async with asgi_client(app) as client:
             request = asyncio.create_task(client.get(f"/v1/scenes/{sid}/trajectory"))
-            await asyncio.sleep(0.1)
+            assert await asyncio.to_thread(entered.wait, 30)  # the worker is in the step
             early = (await client.get("/livez")).status_code
-            await asyncio.sleep(0.6)
+            assert await until(lambda: runtime.engine.stalled_for > 0)
             hung = await client.get("/livez")
             hung_ready = (await client.get("/readyz")).status_code
             release.set()

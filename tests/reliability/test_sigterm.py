@@ -27,6 +27,7 @@ from support import (
     metric,
     metrics,
     sse_events,
+    until,
     upload,
     wait_for,
 )
@@ -68,7 +69,8 @@ def test_sigterm_under_mixed_load_completes_everything_in_flight():
                 assert first_tokens.acquire(timeout=60)
 
             fresh = [upload(client, lidar_scene(951 + i)) for i in range(2)]  # their prefills are now waiting
-            time.sleep(0.1)  # the uploads' own background prefix calls look the scene up too
+            # The uploads' own background prefix calls look the scenes up too: wait until both are queued.
+            assert wait_for(lambda: metric(metrics(client), "drivepi_queue_depth", queue="prefill") >= 2)
             baseline = metric(metrics(client), "drivepi_scene_cache_hits_total")
 
             def request(kind: str, sid: str) -> httpx.Response:
@@ -152,9 +154,10 @@ def test_drain_lets_requests_between_stages_finish(app_runtime):
                 asyncio.ensure_future(client.get(f"/v1/scenes/{sid}/trajectory")),
             ]
             assert await asyncio.to_thread(entered.wait, 30)
-            await asyncio.sleep(0.3)  # the four are parked on the prefill (or queued behind it)
+            # The four are in flight, parked on the prefill (or queued behind it: infer's own scene).
+            assert await until(lambda: runtime.inflight >= 4 and runtime.engine.stats().queue_depths["prefill"] >= 1)
             draining = asyncio.ensure_future(runtime.drain())
-            await asyncio.sleep(0.1)
+            assert await until(lambda: runtime.phase == "draining")
             ready = await client.get("/readyz")
             refused = await client.post(f"/v1/scenes/{sid}/answer", json={"question": QUESTION, "max_new_tokens": 1})
             release.set()

@@ -308,24 +308,21 @@ def test_overload_is_refused_at_once_before_any_work(make_engine, engine_scenes,
             streams = [await engine.generate("scene-3", question) for question in QUESTIONS[:2]]
             assert engine.stats().queue_depths == {"prefill": 2, "heads": 0, "decode": 2}
 
-            started = time.perf_counter()
             with pytest.raises(Overloaded, match="prefill queue is full") as refused:
                 await engine.prefix("scene-extra")
-            prefill_refusal = time.perf_counter() - started
-            started = time.perf_counter()
             with pytest.raises(Overloaded, match="decode queue is full"):
                 await engine.generate("scene-3", QUESTIONS[2])
-            decode_refusal = time.perf_counter() - started
+            # Refused while the worker was still held up: at once, not after the work ahead of them.
+            assert not gate.is_set()
         finally:
             gate.set()
         await asyncio.gather(first, *queued)
         results = await asyncio.gather(*(stream.collect() for stream in streams))
-        return refused.value, prefill_refusal, decode_refusal, results
+        return refused.value, results
 
-    refused, prefill_refusal, decode_refusal, results = run(main())
-    # Refused while the worker was still held up, so nothing was computed for them; and at once (the bound
-    # is loose for a shared, loaded CPU: the refusal itself is microseconds, a prefill hundreds of ms).
-    assert prefill_refusal < 0.1 and decode_refusal < 0.1
+    refused, results = run(main())
+    # Refused while the worker was still held up, so nothing was computed for them (no wall-clock bound:
+    # on a shared CPU that would test the machine, not the engine).
     assert refused.retry_after > 0
     assert prefilled == ["scene-0", "scene-1", "scene-2"]
     assert observer.rejections == ["overloaded", "overloaded"]

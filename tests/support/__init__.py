@@ -13,11 +13,11 @@ Example::
 """
 
 from .app import asgi_client, ready_app
-from .parsing import error_of, metric, metrics, sse_events, wait_for
+from .parsing import error_of, metric, metrics, sse_events, until, wait_for
 from .scenes import MSGPACK, NUSCENES_SAMPLE, lidar_scene, nuscenes_scene, upload
 from .server import STARTUP_TIMEOUT_S, ServerProcess, free_port
 
 __all__ = [
     "MSGPACK", "NUSCENES_SAMPLE", "STARTUP_TIMEOUT_S", "ServerProcess", "asgi_client", "error_of", "free_port",
-    "lidar_scene", "metric", "metrics", "nuscenes_scene", "ready_app", "sse_events", "upload", "wait_for",
+    "lidar_scene", "metric", "metrics", "nuscenes_scene", "ready_app", "sse_events", "until", "upload", "wait_for",
 ]

@@ -3,6 +3,7 @@ for a condition instead of sleeping a fixed time."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import time
 from collections.abc import Callable, Iterator
@@ -53,4 +54,14 @@ def wait_for(condition: Callable[[], object], timeout: float = 20.0, interval: f
         if condition():
             return True
         time.sleep(interval)
+    return bool(condition())
+
+
+async def until(condition: Callable[[], object], timeout: float = 20.0, interval: float = 0.01) -> bool:
+    """``wait_for`` inside an event loop: polls without blocking the loop (an in-process app runs on it)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        await asyncio.sleep(interval)
     return bool(condition())

@@ -32,7 +32,8 @@ def free_port() -> int:
 class ServerProcess:
     """``python -m drivepi.service ARGS --port <free>`` on the CPU; its log goes to a file (``log_path``).
 
-    No ``DRIVEPI_*`` variable is inherited: the flags say everything. ``threads`` is OMP_NUM_THREADS.
+    No ``DRIVEPI_*`` variable is inherited: the flags say everything. ``threads`` is OMP_NUM_THREADS
+    (None: as this process has it).
 
     Example::
 
@@ -40,7 +41,8 @@ class ServerProcess:
             assert http.get("/readyz").status_code == 200
     """
 
-    def __init__(self, *args: str, threads: int = 2, log_dir: Path | None = None, cwd: Path | None = None) -> None:
+    def __init__(self, *args: str, threads: int | None = 2, log_dir: Path | None = None,
+                 cwd: Path | None = None) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         if log_dir is None:
@@ -50,7 +52,9 @@ class ServerProcess:
         else:
             self.log_path = Path(log_dir) / f"replica-{self.port}.log"
         env = {k: v for k, v in os.environ.items() if not k.startswith("DRIVEPI_")}
-        env.update(PYTHONUNBUFFERED="1", OMP_NUM_THREADS=str(threads))
+        env["PYTHONUNBUFFERED"] = "1"
+        if threads is not None:
+            env["OMP_NUM_THREADS"] = str(threads)
         with open(self.log_path, "wb") as log:
             self.process = subprocess.Popen(
                 [sys.executable, "-m", "drivepi.service", "--host", "127.0.0.1", "--port", str(self.port),
