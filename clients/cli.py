@@ -67,14 +67,15 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     plan = subparsers.add_parser("plan", parents=[server], help="print the planned trajectory (6 waypoints, 0.5 s)")
     plan.add_argument("scene", metavar="SCENE", help=SCENE_HELP)
     plan.add_argument("--samples", type=int, default=1, help="trajectory samples to draw (default 1)")
-    plan.add_argument("--seed", type=int, default=None, help="makes the samples reproducible")
+    plan.add_argument("--seed", type=int, default=None, help="which plan (server default 0, the one bev draws)")
     plan.add_argument("--json", action="store_true", help="print the server's JSON instead of a table")
     plan.set_defaults(func=run_plan)
 
     bev = subparsers.add_parser("bev", parents=[server], help="save a bird's-eye-view picture of the predicted occupancy")
     bev.add_argument("scene", metavar="SCENE", help=SCENE_HELP)
     bev.add_argument("--out", type=Path, required=True, help="PNG file to write")
-    bev.add_argument("--z-min", type=float, default=None, help="lowest height shown, metres (server default -1)")
+    bev.add_argument("--z-min", type=float, default=None,
+                     help="lowest height shown, metres (server default 0.2: above the ground; -1 adds it)")
     bev.add_argument("--z-max", type=float, default=None, help="highest height shown, metres (server default 5.4)")
     bev.set_defaults(func=run_bev)
 
