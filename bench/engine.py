@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
 import platform
 import statistics
@@ -39,8 +40,9 @@ from transformers import Qwen2ForCausalLM
 
 from drivepi.clients.wire import Scene
 from drivepi.model import DrivePI, load_default
-from drivepi.model.drivepi import PrefixState
-from drivepi.model.generation import SamplingParams
+from drivepi.model.drivepi import PrefixState, plan_noise
+from drivepi.model.generation import DEFAULT_PLAN_SEED, SamplingParams
+from drivepi.model.grounding import TRAJECTORY_CUE, VELOCITY_CUE
 from drivepi.model.preprocess import preprocess
 from drivepi.model.world import generate_scene
 from drivepi.service.engine import Engine, EngineConfig
@@ -90,30 +92,31 @@ def reference_throughput(model: DrivePI, prefixes: dict, work: list[tuple[str, s
 
 
 def transformers_llm(model: DrivePI) -> Qwen2ForCausalLM:
-    """A stock ``Qwen2ForCausalLM`` holding DrivePI's LLM and LM-head weights."""
+    """A stock ``Qwen2ForCausalLM`` around DrivePI's own LLM and LM head (the same modules, so the text
+    adapter's hooks run in it too)."""
     llm = Qwen2ForCausalLM(model.config.text_config)
-    state = {f"model.{name}": tensor for name, tensor in model.llm.state_dict().items()}
-    state["lm_head.weight"] = model.lm_head.weight
-    llm.load_state_dict(state)
+    llm.model, llm.lm_head = model.llm, model.lm_head
     return llm.to(model.device, model.dtype).eval()
 
 
 @torch.inference_mode()
-def transformers_throughput(model: DrivePI, llm: Qwen2ForCausalLM, vision: dict[str, torch.Tensor],
-                            prefixes: dict[str, PrefixState], work: list[tuple[str, str]], max_new_tokens: int,
-                            reference: dict) -> tuple[float, int, int]:
-    """Sequential ``generate()`` on prefix + question embeddings: (seconds, tokens, answers equal to the reference)."""
+def transformers_throughput(model: DrivePI, llm: Qwen2ForCausalLM, prefixes: dict[str, PrefixState],
+                            work: list[tuple[str, str]], max_new_tokens: int, reference: dict) -> tuple[float, int, int]:
+    """Sequential ``generate()`` continuing each scene's cached prefix with the grounded question embeddings:
+    (seconds, tokens, answers equal to the reference up to where the heads write their numbers)."""
     def run(scene_id: str, question: str, new_tokens: int) -> list[int]:
-        question_ids = torch.tensor([model.question_ids(question)], device=model.device)
+        question_ids = model.layout.question_ids(question)
         prefix = prefixes[scene_id]
-
-        def features() -> torch.Tensor:  # F_out, for the feature grounding of a written position
-            return model.bev_decoder(prefix.vision_hidden, prefix.bev)
-
-        embeds = torch.cat([model.prefix_embeddings(vision[scene_id]), model.text_embeddings(question_ids, features)], dim=1)
-        mask = torch.ones(embeds.shape[:2], dtype=torch.long, device=model.device)  # (1, T)
-        out = llm.generate(inputs_embeds=embeds, attention_mask=mask, max_new_tokens=new_tokens,
-                           do_sample=False, pad_token_id=0, eos_token_id=None)
+        slots = torch.tensor([len(question_ids) - 1], device=model.device)
+        embeds, _ = model.text_embeddings(torch.tensor([question_ids], device=model.device), model.head_inputs(prefix),
+                                          slots, plan_noise(DEFAULT_PLAN_SEED, 1))
+        # generate() takes embeddings of the whole sequence and feeds only the part past its cache: the
+        # prefix part is a placeholder that is never read.
+        embeds = torch.cat([embeds.new_zeros(1, prefix.length, embeds.shape[2]), embeds], dim=1)
+        mask = torch.ones(1, prefix.length + len(question_ids), dtype=torch.long, device=model.device)
+        with model.text_adapter.active() if model.text_adapter is not None else contextlib.nullcontext():
+            out = llm.generate(inputs_embeds=embeds, past_key_values=prefix.cache(), attention_mask=mask,
+                               max_new_tokens=new_tokens, do_sample=False, pad_token_id=0, eos_token_id=None)
         return out[0].tolist()  # (new tokens,): with inputs_embeds only the generated ids come back
 
     run(*work[0], 4)  # warm-up
@@ -123,7 +126,12 @@ def transformers_throughput(model: DrivePI, llm: Qwen2ForCausalLM, vision: dict[
         ids = run(scene_id, question, max_new_tokens)
         tokens += len(ids)
         expected = reference[scene_id, question]
-        same += ids[: len(expected)] == expected
+        written = len(expected)  # transformers writes no head numbers: compare up to the writer's cue
+        text = model.tokenizer.decode(expected)
+        for cue in (TRAJECTORY_CUE, VELOCITY_CUE):
+            if cue in text:
+                written = next(n for n in range(len(expected) + 1) if cue in model.tokenizer.decode(expected[:n]))
+        same += ids[:written] == expected[:written]
     return time.perf_counter() - started, tokens, same
 
 
@@ -183,7 +191,6 @@ def main() -> None:
     with torch.inference_mode():
         batches = {scene_id: preprocess([scene], model.config) for scene_id, scene in scenes.items()}
         prefixes = {scene_id: model.encode(batch) for scene_id, batch in batches.items()}
-        vision = {scene_id: model.scene_tokens(batch.to(model.device))[0] for scene_id, batch in batches.items()}
     work = jobs(list(scenes), args.requests)
     # Fixed answer lengths (as vLLM's ignore_eos): the trained model ends most answers within a few tokens.
     params = SamplingParams(max_new_tokens=args.max_new_tokens, ignore_eos=True)
@@ -208,7 +215,7 @@ def main() -> None:
             rates[name].append(tokens[name] / seconds)
         seconds, tokens["reference"], reference = reference_throughput(model, prefixes, work, params)
         rates["reference"].append(tokens["reference"] / seconds)
-        seconds, tokens["transformers"], hf_same = transformers_throughput(model, llm, vision, prefixes, work,
+        seconds, tokens["transformers"], hf_same = transformers_throughput(model, llm, prefixes, work,
                                                                            args.max_new_tokens, reference)
         rates["transformers"].append(tokens["transformers"] / seconds)
         for name in ("heads 8", "heads 1"):

@@ -99,10 +99,10 @@ def bench_preset(preset: str, device: torch.device, dtype: torch.dtype, iters: i
     start = time.perf_counter()
     model = build(preset, device, dtype)
     build_s = time.perf_counter() - start
-    row = Row(preset, llm_params, model.prefix_ids.numel(), build_s)
+    row = Row(preset, llm_params, model.layout.prefix_ids.numel(), build_s)
     scene, _ = generate_scene(0)
-    question = torch.tensor([model.question_ids(QUESTION)], device=device)
-    token = torch.tensor([[model.question_ids(QUESTION)[-1]]], device=device)
+    question = model.layout.question_ids(QUESTION)
+    token = torch.tensor([[question[-1]]], device=device)
 
     samples: dict[str, list[float]] = {"preprocess": [], "prefill": [], "heads": [], "decode": []}
     with torch.inference_mode():
@@ -114,7 +114,7 @@ def bench_preset(preset: str, device: torch.device, dtype: torch.dtype, iters: i
                 break
             t_heads, _ = timed(device, heads, model, prefix)
             cache = prefix.cache()
-            model.decode_tokens(question, cache)
+            model.start_answer(prefix, question, cache)
             t_decode, _ = timed(device, model.decode_tokens, token, cache)
             if i > 0:
                 for name, value in zip(samples, (t_pre, t_prefill, t_heads, t_decode)):

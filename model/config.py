@@ -37,11 +37,11 @@ _LLM_PRESETS: dict[str, dict[str, Any]] = {
 # The vision side grows with the backbone, but stays a BEV encoder we train ourselves.
 _VISION_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(bev_channels=64, camera_channels=48, image_size=[96, 176], use_bev_skip=True,
-                         use_feature_grounding=True),
+                         use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16),
     "qwen2.5-0.5b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
-                         use_feature_grounding=True),
+                         use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16),
     "qwen2.5-3b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
-                         use_feature_grounding=True),
+                         use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16),
 }
 
 PRESETS = tuple(_LLM_PRESETS)
@@ -101,6 +101,12 @@ class DrivePIConfig(PreTrainedConfig):
     # Also add to a written position's </OCC> the F_out features of its BEV cell (RoI-style, as GPT4RoI
     # feeds region features), so the text head reads what the dense heads see there. Needs grounding on.
     use_feature_grounding: bool = False
+    # Ground every answer in the heads' own outputs: the occupancy and flow heads at a written position's
+    # </OCC>, and at the answer slot that readout plus the plan, the command and the ego status (grounding.py).
+    use_head_grounding: bool = False
+    # Rank of the low-rank adapter the LLM's projections get at text positions only (0: none); the prefix
+    # runs without it, so a text stage leaves every dense output exactly as it was.
+    text_adapter_rank: int = 0
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50

@@ -1,8 +1,12 @@
-"""DrivePI: BEV encoder → spatial projector → Qwen2 decoder → text, occupancy, flow and trajectory heads.
+"""DrivePI, the network: BEV encoder → spatial projector → Qwen2 decoder → text, occupancy, flow and trajectory heads.
 
 Vision tokens come before the question, so their hidden states (and so occupancy, flow and the
 trajectory) depend on the scene alone: one prefix forward per scene gives everything the dense heads
-need, and its KV cache is reused, as a copy, by every question on that scene.
+need, and its KV cache is reused, as a copy, by every question on that scene. A question's forward reads
+what the heads predict for it (``grounding.py``); its text positions run through the text adapter.
+
+Prompt layout and tokenizer state live in ``layout.py``, the reference generator in ``generation.py``,
+``predict`` in ``predict.py``.
 
 Example::
 
@@ -13,12 +17,12 @@ Example::
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase, Qwen2Model
@@ -26,14 +30,25 @@ from transformers import initialization as init
 
 from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS, Scene
 
-from . import prompts
 from .config import DrivePIConfig
 from .encoder import BEVEncoder
-from .generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
-from .heads import ActionDiffusionHead, FlowHead, OccupancyHead
-from .preprocess import EGO_FEATURES, NO_COMMAND, SceneBatch, preprocess
-from .projector import BEVDecoder, BEVSkip, PositionGrounding, SpatialProjector, VoxelFeatureProjection
-from .tokenizer import load_tokenizer, stop_token_ids
+from .generation import DEFAULT_PLAN_SEED, GenerationResult, SamplingParams, generate
+from .grounding import (
+    EGO_SCALE,
+    AnswerSlot,
+    HeadFacts,
+    HeadReadout,
+    PositionGrounding,
+    TextAdapter,
+    VoxelReadout,
+    ZeroLinear,
+)
+from .heads import ActionDiffusionHead, DenseTargets, FlowHead, HeadInputs, OccupancyHead, in_ego_clearance
+from .layout import PromptLayout
+from .predict import Prediction, predict
+from .preprocess import EGO_FEATURES, NO_COMMAND, SceneBatch
+from .projector import BEVDecoder, BEVSkip, SpatialProjector, VoxelFeatureProjection
+from .tokenizer import load_tokenizer
 
 
 @dataclass
@@ -105,21 +120,10 @@ class HeadOutputs:
     trajectory: torch.Tensor  # [B, S, 6, 2] float32 cumulative ego-frame metres
 
 
-@dataclass
-class Prediction:
-    """Everything DrivePI says about one scene (numpy, CPU)."""
-
-    occupancy: np.ndarray  # uint8 [200, 200, 16], free = 16
-    flow: np.ndarray  # float32 [200, 200, 16, 2]
-    trajectory: np.ndarray  # float32 [6, 2], cumulative (x, y) in the ego frame
-    answer: str | None = None
-
-
 class EgoEmbedding(nn.Module):
     """Ego status (masked), whether it was given, and the one-hot command → one LLM input embedding."""
 
-    # Typical magnitudes of vx, vy (m/s), ax, ay (m/s²) and yaw rate (rad/s), so inputs are O(1).
-    scale = (10.0, 10.0, 3.0, 3.0, 0.5)
+    scale = EGO_SCALE
 
     def __init__(self, config: DrivePIConfig) -> None:
         super().__init__()
@@ -134,8 +138,32 @@ class EgoEmbedding(nn.Module):
         return self.mlp(torch.cat([status, mask, one_hot], dim=1))[:, None]  # (B, 1, C_l)
 
 
+def plan_noise(seed: int | None, batch: int, samples: int = 1) -> torch.Tensor | None:
+    """Initial noise [B, S, 6, 2] for the action head: each scene's from its own generator seeded with ``seed``.
+
+    So a seeded plan does not depend on what the scene was batched with (one generator's stream would:
+    torch draws the same seed's normals differently for 12 and for 36 numbers). None: fresh noise.
+    """
+    if seed is None:
+        return None
+    return torch.stack([torch.randn(samples, NUM_WAYPOINTS, 2, generator=torch.Generator().manual_seed(seed))
+                        for _ in range(batch)])
+
+
+@dataclass
+class DrivePIOutput:
+    """One forward's results: F_out, the loss terms (when targets were given) and, with text, its logits,
+    last hidden states and what the heads said about each text row."""
+
+    features: torch.Tensor  # F_out [B, C, X, Y]
+    losses: dict[str, torch.Tensor] = field(default_factory=dict)
+    lm_logits: torch.Tensor | None = None  # [R, L, V], R = B·K text rows, scene by scene
+    text_hidden: torch.Tensor | None = None  # [R, L, C_l]
+    facts: HeadFacts | None = None
+
+
 class DrivePI(PreTrainedModel):
-    """The whole model. ``tokenizer`` is attached by :meth:`from_pretrained` / :func:`build_model`."""
+    """The whole model. ``tokenizer`` (and its ``layout``) is attached by :meth:`from_pretrained` / :func:`build_model`."""
 
     config_class = DrivePIConfig
     config: DrivePIConfig
@@ -154,6 +182,9 @@ class DrivePI(PreTrainedModel):
         self.lm_head = nn.Linear(text.hidden_size, text.vocab_size, bias=False)
         self.ego_embed = EgoEmbedding(config) if config.use_ego_token else None
         self.grounding = PositionGrounding(config) if config.use_position_grounding else None
+        self.head_readout = HeadReadout(config) if config.use_head_grounding else None
+        self.answer_slot = AnswerSlot(config) if config.use_head_grounding else None
+        self.text_adapter = TextAdapter(config, self.llm) if config.text_adapter_rank else None
         # The paper's ablation: heads read h = Σ softmax(w)_i F_i over all hidden states, or the last one.
         self.layer_weights = nn.Parameter(torch.zeros(text.num_hidden_layers + 1)) if config.use_hidden_weighting else None
         self.bev_decoder = BEVDecoder(config)
@@ -163,13 +194,15 @@ class DrivePI(PreTrainedModel):
             "action": ActionDiffusionHead(config),
         })
         self.tokenizer: PreTrainedTokenizerBase | None = None
+        self.layout: PromptLayout | None = None
         self.post_init()
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
-        if isinstance(module, (BEVSkip, VoxelFeatureProjection)):
+        if isinstance(module, (BEVSkip, VoxelFeatureProjection, ZeroLinear)):
             init.zeros_(module.weight)
-            init.zeros_(module.bias)
+            if module.bias is not None:
+                init.zeros_(module.bias)
         elif isinstance(module, nn.Conv2d):
             init.kaiming_normal_(module.weight, nonlinearity="relu")
         elif isinstance(module, SpatialProjector):
@@ -177,73 +210,12 @@ class DrivePI(PreTrainedModel):
         elif isinstance(module, DrivePI) and module.layer_weights is not None:
             init.zeros_(module.layer_weights)
 
-    # ------------------------------------------------------------------------------------------ tokens
-
     def attach_tokenizer(self, tokenizer: PreTrainedTokenizerBase) -> None:
-        vision_id = tokenizer.convert_tokens_to_ids(prompts.VISION_TOKEN)
-        if vision_id is None or vision_id == tokenizer.unk_token_id:
-            raise ValueError(f"the tokenizer has no {prompts.VISION_TOKEN} token; see tokenizer.add_drivepi_tokens")
-        if len(tokenizer) > self.config.text_config.vocab_size:
-            raise ValueError(f"tokenizer has {len(tokenizer)} tokens, more than the model's vocab {self.config.text_config.vocab_size}")
-        self.config.vision_token_id = vision_id
+        self.layout = PromptLayout(tokenizer, self.config)
+        self.config.vision_token_id = self.layout.vision_id
         self.tokenizer = tokenizer
-        ids = tokenizer(prompts.chat_prefix(self.config.num_scene_tokens), add_special_tokens=False).input_ids
-        self.prefix_ids = torch.tensor(ids, dtype=torch.long)
-        positions = (self.prefix_ids == vision_id).nonzero().flatten()
-        self.vision_start = int(positions[0])
-        self.stop_ids = frozenset(stop_token_ids(tokenizer))
-        self.occ_open_id, self.occ_close_id = tokenizer.convert_tokens_to_ids([prompts.OCC_OPEN, prompts.OCC_CLOSE])
 
-    def text_embeddings(self, input_ids: torch.Tensor,
-                        scene_features: Callable[[], torch.Tensor] | None = None) -> torch.Tensor:
-        """Token embeddings [B, L, C_l], each ``</OCC>`` closing a valid position plus that voxel's grounding.
-
-        ``scene_features`` gives F_out [S, C, X, Y] of the rows' scenes, for feature grounding: one per row,
-        or per B / S rows laid out scene by scene (as ``DynamicCache.batch_repeat_interleave`` lays out a
-        scene's questions). It is only called when a row has a position (decode steps almost never do, so
-        they skip the BEV decoder).
-        """
-        embeds = self.llm.embed_tokens(input_ids)
-        if self.grounding is None:
-            return embeds
-        rows, cols, voxels = self.written_positions(input_ids)
-        if not len(rows):
-            return embeds
-        cells = None
-        if self.grounding.features is not None:
-            if scene_features is None:
-                raise ValueError("this model grounds positions in the scene's features: pass scene_features")
-            features = scene_features()
-            up = self.config.upsample_factor  # voxels per BEV cell along x and y
-            scenes = row_scenes(rows, input_ids.shape[0], features.shape[0])
-            cells = features[scenes, :, voxels[:, 0] // up, voxels[:, 1] // up]  # (N, C): only the cells asked about
-        grounding = self.grounding(voxels, cells)
-        return embeds.index_put((rows, cols), embeds[rows, cols] + grounding)
-
-    def written_positions(self, input_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Every ``</OCC>`` closing one in-grid ``<OCC>(i, j, k)``: its row [N], column [N] and voxel [N, 3]."""
-        closes = (input_ids == self.occ_close_id).nonzero().tolist()  # decode steps: almost always none
-        found, places = [], []
-        for row, col in closes:
-            opens = (input_ids[row, :col] == self.occ_open_id).nonzero()
-            if len(opens) == 0:
-                continue
-            span = self.tokenizer.decode(input_ids[row, int(opens[-1]) : col + 1].tolist())
-            voxels = prompts.parse_positions(span)
-            if len(voxels) == 1 and all(0 <= v < n for v, n in zip(voxels[0], self.config.occupancy_grid)):
-                found.append((row, col))
-                places.append(voxels[0])
-        device = input_ids.device
-        if not found:
-            empty = torch.zeros(0, dtype=torch.long, device=device)
-            return empty, empty, torch.zeros(0, 3, dtype=torch.long, device=device)
-        rows, cols = torch.tensor(found, device=device).T
-        return rows, cols, torch.tensor(places, device=device)
-
-    def question_ids(self, question: str) -> list[int]:
-        return self.tokenizer(prompts.chat_question(question), add_special_tokens=False).input_ids
-
-    # ------------------------------------------------------------------------------------------ forward
+    # ------------------------------------------------------------------------------------------ scene
 
     def scene_tokens(self, batch: SceneBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """Scenes → (vision tokens [B, N, C_l], then the ego token if the model has one; F_bev [B, C, X, Y])."""
@@ -255,153 +227,221 @@ class DrivePI(PreTrainedModel):
 
     def prefix_embeddings(self, scene: torch.Tensor) -> torch.Tensor:
         """[system tokens][scene tokens] embeddings [B, T, C_l]."""
-        ids = self.prefix_ids.to(scene.device)
+        ids, start = self.layout.prefix_ids.to(scene.device), self.layout.vision_start
         embeds = self.llm.embed_tokens(ids)[None].expand(scene.shape[0], -1, -1)  # (B, T, C_l)
-        n = scene.shape[1]
-        return torch.cat([embeds[:, : self.vision_start], scene, embeds[:, self.vision_start + n :]], dim=1)
+        return torch.cat([embeds[:, :start], scene, embeds[:, start + scene.shape[1] :]], dim=1)
 
     def head_features(self, last_hidden: torch.Tensor, all_hidden: tuple[torch.Tensor, ...] | None) -> torch.Tensor:
         """Hidden states at the vision positions (last layer, or the learned mix) → [B, N, C_l]."""
-        span = slice(self.vision_start, self.vision_start + self.config.num_vision_tokens)
+        span = slice(self.layout.vision_start, self.layout.vision_start + self.config.num_vision_tokens)
         if self.layer_weights is None:
             return last_hidden[:, span]
         weights = self.layer_weights.softmax(dim=0)
         return sum(w * h[:, span] for w, h in zip(weights, all_hidden))
 
+    def _prefix(self, batch: SceneBatch, cache: DynamicCache | None) -> tuple[Any, torch.Tensor, torch.Tensor]:
+        """The prefix forward: (LLM output, vision hidden states [B, N, C_l], F_bev)."""
+        tokens, bev = self.scene_tokens(batch)
+        out = self.llm(inputs_embeds=self.prefix_embeddings(tokens), cache=cache, use_cache=cache is not None,
+                       output_hidden_states=self.layer_weights is not None)
+        return out, self.head_features(out.last_hidden_state, out.hidden_states), bev
+
     @torch.no_grad()
     def encode(self, batch: SceneBatch) -> PrefixState:
         """One prefix forward for a batch of scenes (all prefixes have the same length)."""
         batch = batch.to(self.device)
-        tokens, bev = self.scene_tokens(batch)
-        embeds = self.prefix_embeddings(tokens)
         cache = DynamicCache(config=self.config.text_config)
-        out = self.llm(inputs_embeds=embeds, cache=cache, use_cache=True,
-                       output_hidden_states=self.layer_weights is not None)
+        _, vision, bev = self._prefix(batch, cache)
         return PrefixState(
-            keys=[layer.keys for layer in cache.layers],
-            values=[layer.values for layer in cache.layers],
-            vision_hidden=self.head_features(out.last_hidden_state, out.hidden_states),
-            ego=batch.ego, ego_mask=batch.ego_mask, command=batch.command,
+            keys=[layer.keys for layer in cache.layers], values=[layer.values for layer in cache.layers],
+            vision_hidden=vision, ego=batch.ego, ego_mask=batch.ego_mask, command=batch.command,
             bev=bev if self.bev_decoder.skip is not None else None,
         )
 
-    def decode_tokens(self, input_ids: torch.Tensor, cache: DynamicCache, attention_mask: torch.Tensor | None = None,
-                      position_ids: torch.Tensor | None = None, prefix: PrefixState | None = None) -> torch.Tensor:
-        """Extend ``cache`` by ``input_ids`` [B, L]; next-token logits [B, V] of the last position.
+    def head_inputs(self, prefix: PrefixState) -> HeadInputs:
+        """What the dense heads read for a prefix: F_out, the ego status and the command."""
+        return HeadInputs(self.bev_decoder(prefix.vision_hidden, prefix.bev), prefix.ego, prefix.ego_mask, prefix.command)
 
-        ``prefix`` is the rows' scene state, for feature grounding of a written position (questions).
-        """
-        scene_features = None if prefix is None else lambda: self.bev_decoder(prefix.vision_hidden, prefix.bev)
-        out = self.llm(inputs_embeds=self.text_embeddings(input_ids, scene_features), cache=cache, use_cache=True,
-                       attention_mask=attention_mask, position_ids=position_ids)
-        logits = self.lm_head(out.last_hidden_state[:, -1])
-        # Embedding rows past the tokenizer (padding to a round vocab size) are never valid tokens.
-        logits[:, len(self.tokenizer):] = float("-inf")
-        return logits
+    # ------------------------------------------------------------------------------------------ heads
 
     @torch.no_grad()
     def dense_heads(self, prefix: PrefixState) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy labels [B, X, Y, Z] and flow [B, X, Y, Z, 2] from cached vision hidden states."""
-        features = self.bev_decoder(prefix.vision_hidden, prefix.bev)  # (B, C, X, Y)
-        labels = self.heads["occupancy"].decode(self.heads["occupancy"](features))
-        return labels, self.heads["flow"].decode(self.heads["flow"](features), labels, FREE_LABEL)
+        inputs = self.head_inputs(prefix)
+        occupancy, flow = self.heads["occupancy"], self.heads["flow"]
+        labels = occupancy.decode(occupancy(inputs), inputs)
+        # Free space has no velocity; zeroing it keeps the payload honest and sparse-friendly.
+        return labels, flow.decode(flow(inputs), inputs) * (labels != FREE_LABEL)[..., None]
 
     @torch.no_grad()
     def plan(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> torch.Tensor:
-        """Trajectory samples [B, S, 6, 2] (cumulative ego-frame metres); ``seed`` makes them reproducible.
-
-        Each scene's noise comes from its own generator seeded with ``seed``, so a seeded trajectory does
-        not depend on what the scene was batched with (one generator's stream would: torch draws the
-        same seed's normals differently for 12 and for 36 numbers).
-        """
-        features = self.bev_decoder(prefix.vision_hidden, prefix.bev)
-        noise = None
-        if seed is not None:
-            noise = torch.stack([
-                torch.randn(num_samples, NUM_WAYPOINTS, 2, generator=torch.Generator().manual_seed(seed))
-                for _ in range(prefix.batch_size)
-            ])  # (B, S, 6, 2)
+        """Trajectory samples [B, S, 6, 2] (cumulative ego-frame metres); ``seed`` makes them reproducible."""
+        inputs = self.head_inputs(prefix)
         action = self.heads["action"]
-        steps = action(features, prefix.ego.to(features.dtype), prefix.ego_mask, prefix.command, num_samples,
-                       noise=noise)
-        return action.decode(steps)
+        return action.decode(action(inputs, num_samples, noise=plan_noise(seed, prefix.batch_size, num_samples)), inputs)
 
     def run_heads(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> HeadOutputs:
         """All three dense heads of a batch, from the same cached vision hidden states."""
         labels, flow = self.dense_heads(prefix)
         return HeadOutputs(occupancy=labels, flow=flow, trajectory=self.plan(prefix, num_samples, seed))
 
-    @torch.no_grad()
-    def generate(self, prefix: PrefixState, question: str, params: SamplingParams = SamplingParams(),
-                 on_token: Callable[[int, str], None] | None = None) -> GenerationResult:
-        """The reference one-sequence generator: continues from a copy of one scene's prefix KV."""
-        if prefix.batch_size != 1:
-            raise ValueError("generate() takes the prefix of a single scene; see PrefixState.select")
-        question_ids = self.question_ids(question)
-        limit = self.config.text_config.max_position_embeddings
-        if prefix.length + len(question_ids) + params.max_new_tokens > limit:
-            raise ValueError(f"question: too long ({len(question_ids)} tokens) for the {limit}-token context")
-        cache = prefix.cache()
-        logits = self.decode_tokens(torch.tensor([question_ids], device=self.device), cache, prefix=prefix)
-        text = SequenceText(self.tokenizer, params, self.stop_ids)
-        sampler = TokenSampler(params)
-        while True:
-            token = sampler.sample(logits[0])
-            piece = text.add(token)
-            if on_token is not None and text.finish_reason != "eos_token":
-                on_token(token, piece)
-            if text.finish_reason is not None:
-                break
-            logits = self.decode_tokens(torch.tensor([[token]], device=self.device), cache)
-        return GenerationResult(text.text, text.token_ids, text.finish_reason, prefix.length + len(question_ids))
+    def read_voxels(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor) -> VoxelReadout:
+        """The occupancy and flow heads at ``voxels`` [N, 3] of scenes ``scenes`` [N]: what their routes return there."""
+        n = torch.arange(len(voxels), device=voxels.device)
+        logits = self.heads["occupancy"].at(inputs.features, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
+        flow = self.heads["flow"].at(inputs.features, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
+        label = logits.argmax(dim=-1)
+        label[in_ego_clearance(voxels, tuple(self.config.occupancy_grid))] = FREE_LABEL
+        return VoxelReadout(logits.softmax(dim=-1), label, flow * (label != FREE_LABEL)[:, None])
 
-    def forward(self, batch: SceneBatch, text_ids: torch.Tensor | None = None) -> dict[str, Any]:
-        """The full training forward: prefix + optional text [B, L] in one pass; raw head outputs.
+    # ------------------------------------------------------------------------------------------ text
 
-        Returns ``lm_logits`` [B, L, V] for the text positions (None without text), ``occupancy``
-        logits, ``flow``, ``features`` (F_out, for the action head's loss).
+    def text_embeddings(self, input_ids: torch.Tensor, inputs: HeadInputs | None = None,
+                        answer_slots: torch.Tensor | None = None,
+                        noise: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
+        """Token embeddings [R, L, C_l] of text rows with their grounding, and what the heads say about each row.
+
+        ``inputs`` are the head inputs of the rows' S scenes (R / S rows per scene, scene by scene, as
+        ``DynamicCache.batch_repeat_interleave`` lays out a scene's questions); ``answer_slots`` [R] the
+        column of each row's answer slot (a question forward; None for decode steps, which carry no
+        grounding); ``noise`` the action head's noise [S, 1, 6, 2] for the rows' plans.
         """
-        tokens, bev = self.scene_tokens(batch)
-        # Prefix, then text over its cache: the text's feature grounding reads F_out, which the prefix makes.
-        cache = DynamicCache(config=self.config.text_config) if text_ids is not None else None
-        out = self.llm(inputs_embeds=self.prefix_embeddings(tokens), cache=cache, use_cache=cache is not None,
-                       output_hidden_states=self.layer_weights is not None)
-        features = self.bev_decoder(self.head_features(out.last_hidden_state, out.hidden_states), bev)
-        lm_logits = None
-        if text_ids is not None:
-            text = self.llm(inputs_embeds=self.text_embeddings(text_ids, lambda: features), cache=cache, use_cache=True)
-            # The last prefix position predicts the first text token, so keep it.
-            lm_logits = self.lm_head(torch.cat([out.last_hidden_state[:, -1:], text.last_hidden_state], dim=1))
-        return {
-            "lm_logits": lm_logits,
-            "occupancy": self.heads["occupancy"](features),
-            "flow": self.heads["flow"](features),
-            "features": features,
-        }
+        embeds = self.llm.embed_tokens(input_ids)
+        rows, cols, voxels = self.layout.written_positions(input_ids)
+        if len(rows) and inputs is None and (self.head_readout is not None or self.config.use_feature_grounding):
+            raise ValueError("this model grounds written positions in the scene: pass the scene's head inputs")
+        scenes = None if inputs is None else row_scenes(torch.arange(len(input_ids), device=input_ids.device),
+                                                        len(input_ids), inputs.features.shape[0])
+        readout = None
+        if inputs is not None and len(rows):
+            with torch.no_grad():  # the text reads what the heads predict; the heads learn from their own losses
+                readout = self.read_voxels(inputs, scenes[rows], voxels)
+        if len(rows) and self.grounding is not None:
+            cells = None
+            if self.grounding.features is not None:
+                up = self.config.upsample_factor  # voxels per BEV cell along x and y
+                cells = inputs.features[scenes[rows], :, voxels[:, 0] // up, voxels[:, 1] // up]  # (N, C)
+            added = self.grounding(voxels, cells)
+            if self.head_readout is not None:
+                added = added + self.head_readout(readout)
+            embeds = embeds.index_put((rows, cols), embeds[rows, cols] + added)
+        if answer_slots is None or inputs is None:
+            return embeds, None
+        facts = self._facts(inputs, scenes, rows, cols, voxels, readout, answer_slots, noise)
+        if self.answer_slot is not None:
+            slots = torch.arange(len(input_ids), device=input_ids.device)
+            embeds = embeds.index_put((slots, answer_slots), embeds[slots, answer_slots] + self.answer_slot(facts))
+        return embeds, facts
+
+    @torch.no_grad()
+    def _facts(self, inputs: HeadInputs, scenes: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
+               voxels: torch.Tensor, readout: VoxelReadout | None, answer_slots: torch.Tensor,
+               noise: torch.Tensor | None) -> HeadFacts:
+        """Each row's plan, and the heads at the question's last written position (before its answer slot)."""
+        count, device = len(answer_slots), answer_slots.device
+        last = torch.full((count,), -1, dtype=torch.long, device=device)
+        for index, (row, col) in enumerate(zip(rows.tolist(), cols.tolist())):  # row-major: later columns win
+            if col <= int(answer_slots[row]):
+                last[row] = index
+        has = last >= 0
+        classes = self.config.num_classes
+        probs = torch.zeros(count, classes, device=device)
+        label = torch.full((count,), FREE_LABEL, dtype=torch.long, device=device)
+        flow = torch.zeros(count, 2, device=device)
+        voxel = torch.full((count, 3), -1, dtype=torch.long, device=device)
+        if readout is not None and bool(has.any()):
+            picked = last[has]
+            probs[has], label[has], flow[has], voxel[has] = readout.probs[picked], readout.label[picked], readout.flow[picked], voxels[picked]
+        action = self.heads["action"]
+        steps = action(inputs, 1, noise=noise)[:, 0].float()  # (S, 6, 2)
+        return HeadFacts(plan=steps[scenes], voxel=voxel, has_voxel=has, readout=VoxelReadout(probs, label, flow),
+                         ego=inputs.ego[scenes], ego_mask=inputs.ego_mask[scenes], command=inputs.command[scenes])
+
+    def _text_positions(self) -> contextlib.AbstractContextManager:
+        return self.text_adapter.active() if self.text_adapter is not None else contextlib.nullcontext()
+
+    def text_forward(self, input_ids: torch.Tensor, cache: DynamicCache, inputs: HeadInputs | None = None,
+                     answer_slots: torch.Tensor | None = None, noise: torch.Tensor | None = None,
+                     attention_mask: torch.Tensor | None = None,
+                     position_ids: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
+        """Extend ``cache`` by text rows ``input_ids`` [R, L]: their last hidden states [R, L, C_l] and head facts."""
+        embeds, facts = self.text_embeddings(input_ids, inputs, answer_slots, noise)
+        with self._text_positions():
+            out = self.llm(inputs_embeds=embeds, cache=cache, use_cache=True, attention_mask=attention_mask,
+                           position_ids=position_ids)
+        return out.last_hidden_state, facts
+
+    def next_token_logits(self, hidden: torch.Tensor) -> torch.Tensor:
+        """Logits [B, V] from last hidden states [B, C_l]; rows past the tokenizer (vocab padding) are never valid."""
+        logits = self.lm_head(hidden)
+        logits[:, len(self.tokenizer):] = float("-inf")
+        return logits
+
+    def decode_tokens(self, input_ids: torch.Tensor, cache: DynamicCache, attention_mask: torch.Tensor | None = None,
+                      position_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """A decode step: extend ``cache`` by ``input_ids`` [B, L]; next-token logits [B, V] of the last position."""
+        hidden, _ = self.text_forward(input_ids, cache, attention_mask=attention_mask, position_ids=position_ids)
+        return self.next_token_logits(hidden[:, -1])
+
+    @torch.no_grad()
+    def start_answer(self, prefix: PrefixState, question_ids: Sequence[int], cache: DynamicCache,
+                     plan_seed: int | None = DEFAULT_PLAN_SEED) -> tuple[torch.Tensor, HeadFacts]:
+        """A question's forward over ``cache`` (a copy of one scene's prefix KV): first-token logits [V] and head facts.
+
+        The plan it reads is the one :meth:`plan` gives for ``plan_seed``, so a trajectory written into the
+        answer is the trajectory route's for the same seed.
+        """
+        if prefix.batch_size != 1:
+            raise ValueError("start_answer() takes the prefix of a single scene; see PrefixState.select")
+        ids = torch.tensor([list(question_ids)], device=self.device)
+        slots = torch.tensor([len(question_ids) - 1], device=self.device)
+        hidden, facts = self.text_forward(ids, cache, self.head_inputs(prefix), slots, plan_noise(plan_seed, 1))
+        return self.next_token_logits(hidden[:, -1])[0], facts
+
+    def forward(self, scenes: SceneBatch | PrefixState, text_ids: torch.Tensor | None = None,
+                answer_slots: torch.Tensor | None = None, targets: DenseTargets | None = None,
+                detach_dense: bool = False, noise: torch.Tensor | None = None) -> DrivePIOutput:
+        """The training forward: what serving runs (prefix, heads, question rows over the prefix's cache), in one call.
+
+        ``scenes`` is a batch of B scenes, or their cached :class:`PrefixState` (the text stage: the
+        prefix is frozen, so it is read instead of recomputed). ``text_ids`` [B·K, L] are K right-padded
+        question + answer rows per scene (scene by scene) with their ``answer_slots`` [B·K]; ``targets``
+        add the dense heads' loss terms; ``detach_dense`` stops them at the LLM's output. ``noise``
+        [B, 1, 6, 2] is the action head's noise for the rows' plans.
+        """
+        cache = None
+        if isinstance(scenes, PrefixState):
+            cache = scenes.cache() if text_ids is not None else None
+            features = self.bev_decoder(scenes.vision_hidden, scenes.bev)
+        else:
+            cache = DynamicCache(config=self.config.text_config) if text_ids is not None else None
+            _, vision, bev = self._prefix(scenes, cache)
+            features = self.bev_decoder(vision.detach() if detach_dense else vision, bev)
+        inputs = HeadInputs(features, scenes.ego, scenes.ego_mask, scenes.command)
+        output = DrivePIOutput(features)
+        if targets is not None:
+            for head in self.heads.values():
+                output.losses.update(head.loss(inputs, targets))
+        if text_ids is None:
+            return output
+        cache.batch_repeat_interleave(text_ids.shape[0] // scenes.batch_size)
+        # Right padding needs no attention mask: pads come after every real token of their row.
+        text_inputs = HeadInputs(features.detach(), scenes.ego, scenes.ego_mask, scenes.command)
+        output.text_hidden, output.facts = self.text_forward(text_ids, cache, text_inputs, answer_slots, noise)
+        output.lm_logits = self.lm_head(output.text_hidden)
+        return output
 
     # ------------------------------------------------------------------------------------------ high level
 
-    @torch.no_grad()
+    def generate(self, prefix: PrefixState, question: str, params: SamplingParams = SamplingParams(),
+                 on_token: Callable[[int, str], None] | None = None) -> GenerationResult:
+        """The reference one-sequence generator (``generation.generate``)."""
+        return generate(self, prefix, question, params, on_token)
+
     def predict(self, scenes: Sequence[Scene], questions: Sequence[str | None] | None = None,
                 max_new_tokens: int = 64) -> list[Prediction]:
-        """All heads for each scene, plus a greedy answer where a question is given."""
-        prefix = self.encode(preprocess(list(scenes), self.config))
-        heads = self.run_heads(prefix, seed=0)
-        questions = list(questions) if questions is not None else [None] * len(scenes)
-        if len(questions) != len(scenes):
-            raise ValueError("questions: give one (or None) per scene")
-        predictions = []
-        for i, question in enumerate(questions):
-            answer = None
-            if question is not None:
-                answer = self.generate(prefix.select(i), question, SamplingParams(max_new_tokens=max_new_tokens)).text
-            predictions.append(Prediction(
-                occupancy=heads.occupancy[i].cpu().numpy(),
-                flow=heads.flow[i].cpu().numpy().astype(np.float32),
-                trajectory=heads.trajectory[i, 0].cpu().numpy().astype(np.float32),
-                answer=answer,
-            ))
-        return predictions
+        """All heads for each scene, plus a greedy answer where a question is given (``predict.predict``)."""
+        return predict(self, scenes, questions, max_new_tokens)
 
     # ------------------------------------------------------------------------------------------ checkpoints
 

@@ -29,8 +29,10 @@ import torch
 
 from drivepi.clients.wire import NUM_WAYPOINTS, WAYPOINT_DT
 
-from .drivepi import DrivePI
+from . import prompts
+from .drivepi import DrivePI, PrefixState
 from .generation import SamplingParams
+from .grounding import RowFacts, head_answer_text, plan_action
 from .metrics import PlanningAccumulator, QAAccumulator, bev_obstacles_from_boxes
 from .metrics.ray import RayIoUAccumulator
 from .metrics.voxel import VoxelIoUAccumulator
@@ -91,11 +93,11 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         planning.update(heads.trajectory[0, 0].float().cpu().numpy(), truth.trajectory, future_obstacles(truth))
         if config.text:
             qa_config = QAConfig(num_status=config.num_status, num_class=config.num_class)
-            for record in generate_qa(truth, np.random.default_rng(seed), qa_config):
-                if record["task"] not in TEXT_TASKS:
-                    continue
+            records = [r for r in generate_qa(truth, np.random.default_rng(seed), qa_config) if r["task"] in TEXT_TASKS]
+            heads_say = head_answers(model, prefix, heads.trajectory[0, 0], records)
+            for record, head in zip(records, heads_say):
                 answer = model.generate(prefix, record["question"], params).text
-                qa.update(record["task"], answer, record["answer"])
+                qa.update(record["task"], answer, record["answer"], head)
                 if record["task"] in SHORT_ANSWER_TASKS:
                     qa.update("exact", answer, record["answer"])
         if progress:
@@ -113,6 +115,30 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
     if config.text:
         report["text"] = qa.compute()
     return report
+
+
+def head_answers(model: DrivePI, prefix: PrefixState, plan: torch.Tensor, records: list[dict]) -> list[str]:
+    """What the heads alone answer to each question: the label and flow at its voxel, the plan and its action.
+
+    ``plan`` [6, 2] is the trajectory route's plan for the default seed, which the answers read too.
+    """
+    positioned = [prompts.parse_positions(r["question"]) for r in records]
+    voxels = [found[-1] for found in positioned if found]
+    readout = None
+    if voxels:
+        inputs = model.head_inputs(prefix)
+        readout = model.read_voxels(inputs, torch.zeros(len(voxels), dtype=torch.long, device=model.device),
+                                    torch.tensor(voxels, device=model.device))
+    steps = [(float(dx), float(dy)) for dx, dy in torch.diff(plan.float(), dim=0, prepend=plan.new_zeros(1, 2)).tolist()]
+    action = int(plan_action(plan.float()[None])[0])
+    answers, n = [], 0
+    for record, found in zip(records, positioned):
+        label = flow = None
+        if found:
+            label, flow = int(readout.label[n]), tuple(float(v) for v in readout.flow[n].tolist())
+            n += 1
+        answers.append(head_answer_text(record["task"], RowFacts(steps, label, flow), action))
+    return answers
 
 
 def _cell(value: float, digits: int = 1) -> str:
@@ -138,12 +164,23 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
     if text:
         lines += [
             "",
-            "| status acc. | class acc. | flow error (m/s) | action acc. | text traj. L2 avg | traj. parsed | exact match |",
-            "|---:|---:|---:|---:|---:|---:|---:|",
+            "| status acc. | class acc. | occupied (class) | flow error (m/s) | action acc. | text traj. L2 avg | traj. parsed | exact match |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|",
             "| " + " | ".join([_cell(text.get("status_accuracy")), _cell(text.get("class_accuracy")),
+                              _cell(text.get("class_occupied_accuracy")),
                               _cell(text.get("flow_error"), 2), _cell(text.get("action_accuracy")),
                               _cell(text.get("trajectory/L2_avg"), 2), _cell(text.get("trajectory/parsed")),
                               _cell(text.get("exact_match"))]) + " |",
+            "",
+            "Action accuracy by true action (straight / left / right / stop): "
+            + " / ".join(_cell(text.get(f"action/{name}")) for name in prompts.ACTION_NAMES),
+            "",
+            "Text vs heads agreement (%): the answer says what the model's own heads say",
+            "",
+            "| status | class | action | trajectory (≤ 5 cm) | flow |",
+            "|---:|---:|---:|---:|---:|",
+            "| " + " | ".join(_cell(text.get(f"agreement/{task}"))
+                             for task in ("status", "class", "action", "trajectory", "flow")) + " |",
         ]
     return "\n".join(lines)
 

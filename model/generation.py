@@ -1,4 +1,4 @@
-"""Per-sequence sampling and stop handling, shared by the reference generator and the batching engine.
+"""Per-sequence sampling and stop handling, shared by the reference generator (here) and the batching engine.
 
 A request's sampling parameters are its own configuration (STYLE §3): checked once, never edited.
 Each sequence owns a seeded ``torch.Generator``, so a seeded answer does not depend on what else was
@@ -7,13 +7,21 @@ in the batch.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 from tokenizers.decoders import DecodeStream
 from transformers import PreTrainedTokenizerBase
 from transformers.generation.logits_process import LogitsProcessor, TemperatureLogitsWarper, TopPLogitsWarper
 
+from .grounding import AnswerWriter
+
+if TYPE_CHECKING:
+    from .drivepi import DrivePI, PrefixState
+
+DEFAULT_PLAN_SEED = 0  # the plan a request gets without a seed: the trajectory route's, its answers' and the BEV's
 # Finish reasons, named as TGI names them (the stream format is TGI's).
 FINISH_EOS, FINISH_STOP, FINISH_LENGTH = "eos_token", "stop_sequence", "length"
 
@@ -36,6 +44,16 @@ class SamplingParams:
     ignore_eos: bool = False
 
     def __post_init__(self) -> None:
+        # Types first: comparing a str or None would raise TypeError instead of naming the field.
+        if isinstance(self.max_new_tokens, bool) or not isinstance(self.max_new_tokens, int):
+            raise ValueError("max_new_tokens: must be an integer")
+        for name, value in (("temperature", self.temperature), ("top_p", self.top_p)):
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"{name}: must be a number")
+        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, int)):
+            raise ValueError("seed: must be an integer")
+        if not isinstance(self.stop, tuple) or not all(isinstance(s, str) for s in self.stop):
+            raise ValueError("stop: must be a tuple of strings")
         if not 1 <= self.max_new_tokens <= 4096:
             raise ValueError("max_new_tokens: must be between 1 and 4096")
         if not 0.0 <= self.temperature <= 10.0:
@@ -59,7 +77,7 @@ class TokenSampler:
         self.params = params
         self.warpers: list[LogitsProcessor] = []
         if not params.is_greedy:
-            self.warpers.append(TemperatureLogitsWarper(params.temperature))
+            self.warpers.append(TemperatureLogitsWarper(float(params.temperature)))  # it refuses an int
             if params.top_p < 1.0:
                 self.warpers.append(TopPLogitsWarper(params.top_p))
         self.generator = torch.Generator()
@@ -75,6 +93,9 @@ class TokenSampler:
         for warper in self.warpers:
             scores = warper(None, scores)
         probs = scores.softmax(dim=-1)
+        if not torch.isfinite(probs).all() and torch.isfinite(logits).all():
+            # A tiny temperature overflows logits / T to inf (and inf - inf is NaN): its limit is greedy.
+            return int(logits.argmax())
         return int(torch.multinomial(probs[0], 1, generator=self.generator))
 
 
@@ -124,3 +145,38 @@ class GenerationResult:
     @property
     def generated_tokens(self) -> int:
         return len(self.token_ids)
+
+
+def plan_seed(params: SamplingParams) -> int:
+    """The plan seed an answer reads: the request's seed, else the trajectory route's default."""
+    return params.seed if params.seed is not None else DEFAULT_PLAN_SEED
+
+
+@torch.no_grad()
+def generate(model: DrivePI, prefix: PrefixState, question: str, params: SamplingParams = SamplingParams(),
+             on_token: Callable[[int, str], None] | None = None) -> GenerationResult:
+    """The reference one-sequence generator: continues from a copy of one scene's prefix KV.
+
+    The batching engine must give the same tokens for the same request (tests/service/test_engine.py).
+    """
+    if prefix.batch_size != 1:
+        raise ValueError("generate() takes the prefix of a single scene; see PrefixState.select")
+    question_ids = model.layout.question_ids(question)
+    limit = model.config.text_config.max_position_embeddings
+    if prefix.length + len(question_ids) + params.max_new_tokens > limit:
+        raise ValueError(f"question: too long ({len(question_ids)} tokens) for the {limit}-token context")
+    cache = prefix.cache()
+    logits, facts = model.start_answer(prefix, question_ids, cache, plan_seed(params))
+    text = SequenceText(model.tokenizer, params, model.layout.stop_ids)
+    sampler = TokenSampler(params)
+    writer = AnswerWriter(model.tokenizer, facts.row(0))
+    while True:
+        token = writer.next(sampler, logits)
+        piece = text.add(token)
+        writer.observe(text.text)
+        if on_token is not None and text.finish_reason != FINISH_EOS:
+            on_token(token, piece)
+        if text.finish_reason is not None:
+            break
+        logits = model.decode_tokens(torch.tensor([[token]], device=model.device), cache)[0]
+    return GenerationResult(text.text, text.token_ids, text.finish_reason, prefix.length + len(question_ids))

@@ -1,14 +1,18 @@
 """The dense heads, all reading F_out (the LLM's hidden states at the vision positions, un-patchified).
 
-Every head has the same contract: ``forward`` (features → raw outputs), ``loss`` (raw outputs + targets
-→ scalar terms) and ``decode`` (raw outputs → what the API returns).
+Every head has one contract (:class:`DenseHead`): ``forward(inputs)`` gives its raw output,
+``loss(inputs, targets)`` its loss terms (a dict; the head's own total under its name), ``decode(raw,
+inputs)`` what the API returns. The occupancy and flow heads also answer for a few voxels alone
+(``at``), exactly as the full map would, so a question about one voxel does not pay for 640,000.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from diffusers import DDIMScheduler
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from torch import nn
@@ -33,56 +37,142 @@ def ego_clearance(grid: tuple[int, int, int]) -> tuple[slice, slice, slice]:
     )
 
 
-class OccupancyHead(nn.Module):
+def in_ego_clearance(voxels: torch.Tensor, grid: tuple[int, int, int]) -> torch.Tensor:
+    """bool [N]: which grid indices [N, 3] lie in :func:`ego_clearance`."""
+    inside = torch.ones(voxels.shape[0], dtype=torch.bool, device=voxels.device)
+    for axis, span in enumerate(ego_clearance(grid)):
+        inside &= (voxels[:, axis] >= span.start) & (voxels[:, axis] < span.stop)
+    return inside
+
+
+@dataclass
+class HeadInputs:
+    """What every dense head reads: F_out [B, C, X, Y] and the ego status and command of the B scenes."""
+
+    features: torch.Tensor
+    ego: torch.Tensor  # [B, 5]
+    ego_mask: torch.Tensor  # [B] bool
+    command: torch.Tensor  # [B] long
+
+
+@dataclass
+class DenseTargets:
+    """Ground truth of the dense tasks for B scenes."""
+
+    labels: torch.Tensor  # long [B, X, Y, Z], free = 16
+    flow: torch.Tensor  # float [B, X, Y, Z, 2] m/s
+    steps: torch.Tensor  # float [B, 6, 2] per-step displacements
+
+
+class DenseHead(nn.Module):
+    """The contract every dense head keeps (see the module docstring)."""
+
+    def forward(self, inputs: HeadInputs) -> torch.Tensor:
+        raise NotImplementedError
+
+    def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def decode(self, raw: torch.Tensor, inputs: HeadInputs) -> torch.Tensor:
+        raise NotImplementedError
+
+
+class ColumnHead(DenseHead):
+    """Upsample ×s → 3×3 conv → per-pixel MLP to Z·channels: FlashOcc's channel-to-height layout.
+
+    ``at`` evaluates it for a few pixels only: a 5×5 window of F_out around each pixel's cell, padded by
+    replication (what the bilinear upsampling does at the map's edge), upsampled, and the conv's zero
+    padding restored where the window leaves the map. The result equals the full map's to float error.
+    """
+
+    window = 2  # cells each side of the pixel's cell: covers the 3×3 conv's reach after bilinear ×2
+
+    def __init__(self, config: DrivePIConfig, channels: int) -> None:
+        super().__init__()
+        c, self.z, self.channels = config.bev_channels, config.occupancy_grid[2], channels
+        self.scale = config.upsample_factor
+        self.upsample = nn.Upsample(scale_factor=self.scale, mode="bilinear", align_corners=False)
+        self.final_conv = nn.Conv2d(c, c, 3, padding=1)
+
+    @property
+    def columns(self) -> nn.Module:
+        """The per-pixel MLP C → Z·channels (named as each head's checkpoints name it)."""
+        raise NotImplementedError
+
+    def forward(self, inputs: HeadInputs) -> torch.Tensor:
+        x = self.final_conv(self.upsample(inputs.features)).permute(0, 2, 3, 1)  # (B, X, Y, C)
+        b, gx, gy, _ = x.shape
+        return self.columns(x).view(b, gx, gy, self.z, self.channels)  # (B, X, Y, Z, channels)
+
+    def at(self, features: torch.Tensor, scenes: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+        """Raw output [N, Z, channels] at ``pixels`` [N, 2] (grid i, j) of scenes ``scenes`` [N] of F_out [S, C, X, Y]."""
+        w, s = self.window, self.scale
+        side = 2 * w + 1
+        padded = F.pad(features, (w, w, w, w), mode="replicate")
+        cells = pixels // s  # the pixel's cell; window rows cells-w … cells+w of the map = cells … cells+2w padded
+        offsets = torch.arange(side, device=features.device)
+        rows = (cells[:, 0, None] + offsets)[:, :, None]  # (N, side, 1)
+        cols = (cells[:, 1, None] + offsets)[:, None, :]  # (N, 1, side)
+        windows = padded[scenes[:, None, None], :, rows, cols].permute(0, 3, 1, 2)  # (N, C, side, side)
+        up = self.upsample(windows)  # (N, C, side·s, side·s); pixel p of the window is map pixel (cells−w)·s + p
+        start = (cells - w) * s
+        grid = torch.tensor(features.shape[2:], device=features.device) * s
+        span = torch.arange(side * s, device=features.device)
+        inside_rows = ((start[:, 0, None] + span) >= 0) & ((start[:, 0, None] + span) < grid[0])
+        inside_cols = ((start[:, 1, None] + span) >= 0) & ((start[:, 1, None] + span) < grid[1])
+        up = up * (inside_rows[:, None, :, None] & inside_cols[:, None, None, :]).to(up.dtype)  # conv pads with 0
+        centre = pixels - start  # (N, 2), the pixel inside its window
+        n = torch.arange(len(pixels), device=features.device)
+        patches = torch.stack([up[n, :, centre[:, 0] + di, centre[:, 1] + dj] for di in (-1, 0, 1) for dj in (-1, 0, 1)], -1)
+        conv = self.final_conv
+        out = torch.einsum("ncq,ocq->no", patches, conv.weight.flatten(2)) + conv.bias  # (N, C) at the pixel
+        return self.columns(out).view(-1, self.z, self.channels)
+
+
+class OccupancyHead(ColumnHead):
     """FlashOcc's BEVOCCHead2D (channel-to-height): 3×3 conv, Linear(C, 2C) → Softplus → Linear(2C, Z·classes)."""
 
     def __init__(self, config: DrivePIConfig) -> None:
-        super().__init__()
-        c, self.z, self.num_classes = config.bev_channels, config.occupancy_grid[2], config.num_classes
-        self.upsample = nn.Upsample(scale_factor=config.upsample_factor, mode="bilinear", align_corners=False)
-        self.final_conv = nn.Conv2d(c, c, 3, padding=1)
-        self.predicter = nn.Sequential(nn.Linear(c, 2 * c), nn.Softplus(), nn.Linear(2 * c, self.z * self.num_classes))
+        super().__init__(config, config.num_classes)
+        c = config.bev_channels
+        self.predicter = nn.Sequential(nn.Linear(c, 2 * c), nn.Softplus(), nn.Linear(2 * c, self.z * self.channels))
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        x = self.final_conv(self.upsample(features)).permute(0, 2, 3, 1)  # (B, X, Y, C)
-        b, gx, gy, _ = x.shape
-        return self.predicter(x).view(b, gx, gy, self.z, self.num_classes)  # (B, X, Y, Z, classes)
+    @property
+    def columns(self) -> nn.Module:
+        return self.predicter
 
-    def loss(self, logits: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Focal + geo/sem scene-class affinity + Lovász terms, and their sum under "occ"."""
-        return losses.occupancy_loss(logits, target.long(), lovasz_max_voxels=200_000)
+    def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
+        """Focal + geo/sem scene-class affinity + Lovász terms (as "occ/focal", …), and their sum under "occ"."""
+        terms = losses.occupancy_loss(self(inputs), targets.labels.long(), lovasz_max_voxels=200_000)
+        return {name if name == "occ" else f"occ/{name}": value for name, value in terms.items()}
 
-    def decode(self, logits: torch.Tensor) -> torch.Tensor:
-        labels = logits.argmax(dim=-1).to(torch.uint8)  # (B, X, Y, Z)
+    def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
+        labels = raw.argmax(dim=-1).to(torch.uint8)  # (B, X, Y, Z)
         labels[(slice(None), *ego_clearance(tuple(labels.shape[1:])))] = FREE_LABEL
         return labels
 
 
-class FlowHead(nn.Module):
+class FlowHead(ColumnHead):
     """Per-voxel (vx, vy): an MLP on the same upsampled features, channel-to-height like the occupancy head."""
 
     def __init__(self, config: DrivePIConfig) -> None:
-        super().__init__()
-        c, self.z = config.bev_channels, config.occupancy_grid[2]
-        self.upsample = nn.Upsample(scale_factor=config.upsample_factor, mode="bilinear", align_corners=False)
-        self.final_conv = nn.Conv2d(c, c, 3, padding=1)
-        self.mlp = nn.Sequential(nn.Linear(c, 2 * c), nn.SiLU(), nn.Linear(2 * c, self.z * 2))
+        super().__init__(config, 2)
+        c = config.bev_channels
+        self.mlp = nn.Sequential(nn.Linear(c, 2 * c), nn.SiLU(), nn.Linear(2 * c, self.z * self.channels))
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        x = self.final_conv(self.upsample(features)).permute(0, 2, 3, 1)  # (B, X, Y, C)
-        b, gx, gy, _ = x.shape
-        return self.mlp(x).view(b, gx, gy, self.z, 2)  # (B, X, Y, Z, 2)
+    @property
+    def columns(self) -> nn.Module:
+        return self.mlp
 
-    def loss(self, flow: torch.Tensor, target: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
         """L1 weighted 1.0 on dynamic and 0.01 on static occupied voxels (free ignored)."""
-        return losses.flow_loss(flow, target, labels.long())
+        return {"flow": losses.flow_loss(self(inputs), targets.flow, targets.labels.long())}
 
-    def decode(self, flow: torch.Tensor, labels: torch.Tensor, free_label: int) -> torch.Tensor:
-        # Free space has no velocity; zeroing it keeps the payload honest and sparse-friendly.
-        return flow.float() * (labels != free_label)[..., None]
+    def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
+        return raw.float()  # free voxels are zeroed with the occupancy labels (DrivePI.dense_heads)
 
 
-class ActionDiffusionHead(nn.Module):
+class ActionDiffusionHead(DenseHead):
     """Truncated DDIM denoiser over 6×2 per-step displacements (as DiffusionDrive), conditioned on F_out.
 
     The anchor is the constant-velocity rollout of the ego status (zeros when none is given); the
@@ -117,11 +207,12 @@ class ActionDiffusionHead(nn.Module):
         self.scheduler.set_timesteps(config.diffusion_train_steps * config.diffusion_inference_steps // self.truncate_step)
         self.inference_timesteps = [int(t) for t in self.scheduler.timesteps if t < self.truncate_step]
 
-    def condition(self, features: torch.Tensor, ego: torch.Tensor, ego_mask: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
-        pooled = self.pool(features)
+    def condition(self, inputs: HeadInputs) -> torch.Tensor:
+        pooled = self.pool(inputs.features)
         scene = self.scene(torch.cat([pooled.mean(dim=(2, 3)), pooled.amax(dim=(2, 3))], dim=1))  # (B, hidden)
-        ego_in = torch.cat([ego * ego_mask[:, None], ego_mask[:, None].to(ego.dtype)], dim=1)
-        return scene + self.ego(ego_in) + self.command(command)
+        ego = inputs.ego.to(inputs.features.dtype)
+        ego_in = torch.cat([ego * inputs.ego_mask[:, None], inputs.ego_mask[:, None].to(ego.dtype)], dim=1)
+        return scene + self.ego(ego_in) + self.command(inputs.command)
 
     @staticmethod
     def anchor(ego: torch.Tensor, ego_mask: torch.Tensor) -> torch.Tensor:
@@ -134,11 +225,11 @@ class ActionDiffusionHead(nn.Module):
         out = self.denoiser(torch.cat([noisy.flatten(1), condition + t], dim=1))
         return out.view(-1, NUM_WAYPOINTS, 2)  # (B, 6, 2) clean residual, scaled
 
-    def forward(self, features: torch.Tensor, ego: torch.Tensor, ego_mask: torch.Tensor, command: torch.Tensor,
-                num_samples: int = 1, generator: torch.Generator | None = None,
+    def forward(self, inputs: HeadInputs, num_samples: int = 1, generator: torch.Generator | None = None,
                 noise: torch.Tensor | None = None) -> torch.Tensor:
         """Sampled per-step displacements [B, S, 6, 2]; ``noise`` [B, S, 6, 2] if given, else drawn from ``generator``."""
-        condition = self.condition(features, ego, ego_mask, command).repeat_interleave(num_samples, dim=0)
+        features = inputs.features
+        condition = self.condition(inputs).repeat_interleave(num_samples, dim=0)
         b = features.shape[0]
         if noise is None:
             noise = torch.randn(b, num_samples, NUM_WAYPOINTS, 2, generator=generator, device="cpu")
@@ -150,18 +241,16 @@ class ActionDiffusionHead(nn.Module):
             predicted = self.denoise(sample, timestep, condition)
             sample = self.scheduler.step(predicted, t, sample).prev_sample
         residual = sample.view(b, num_samples, NUM_WAYPOINTS, 2) * self.residual_scale
-        return self.anchor(ego, ego_mask)[:, None] + residual
+        return self.anchor(inputs.ego.to(features.dtype), inputs.ego_mask)[:, None] + residual
 
-    def loss(self, features: torch.Tensor, ego: torch.Tensor, ego_mask: torch.Tensor, command: torch.Tensor,
-             target_steps: torch.Tensor) -> torch.Tensor:
+    def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
         """L1 of the denoised trajectory at a random truncated noise level (target: per-step displacements)."""
-        clean = (target_steps - self.anchor(ego, ego_mask)) / self.residual_scale
+        clean = (targets.steps - self.anchor(inputs.ego.to(targets.steps.dtype), inputs.ego_mask)) / self.residual_scale
         timestep = torch.randint(0, self.truncate_step, (clean.shape[0],), device=clean.device)
         noisy = self.scheduler.add_noise(clean, torch.randn_like(clean), timestep)
-        predicted = self.denoise(noisy, timestep, self.condition(features, ego, ego_mask, command))
-        return losses.action_loss(predicted * self.residual_scale, clean * self.residual_scale)
+        predicted = self.denoise(noisy, timestep, self.condition(inputs))
+        return {"action": losses.action_loss(predicted * self.residual_scale, clean * self.residual_scale)}
 
-    @staticmethod
-    def decode(steps: torch.Tensor) -> torch.Tensor:
+    def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
         """Per-step displacements → cumulative ego-frame waypoints (what the API returns)."""
-        return steps.float().cumsum(dim=-2)
+        return raw.float().cumsum(dim=-2)

@@ -105,38 +105,3 @@ class BEVDecoder(nn.Module):
 
 class VoxelFeatureProjection(nn.Linear):
     """F_out at a written voxel's BEV cell → the LLM width; its own class so weight init starts it at zero."""
-
-
-class PositionGrounding(nn.Module):
-    """The place embedding of a written grid position ``<OCC>(i, j, k)</OCC>``, added to its ``</OCC>`` token.
-
-    It is the very sin-cos embedding the vision token of the voxel's patch carries, plus learned
-    embeddings of where the voxel sits inside that patch and of its height. So a question's position and
-    the token that sees it share a feature an attention head can match directly, instead of the model
-    having to learn to read three multi-digit numbers and turn them into a place on the grid first.
-
-    With ``use_feature_grounding`` it also adds a projection of F_out at the voxel's BEV cell — what the
-    occupancy and flow heads decode there — so a question about a voxel carries that voxel's evidence,
-    as region-grounded LLMs insert a region's features at its token. The projection starts at zero.
-    """
-
-    def __init__(self, config: DrivePIConfig) -> None:
-        super().__init__()
-        self.voxels_per_patch = config.upsample_factor * config.patch_size  # along x and y
-        self.width = config.text_config.hidden_size
-        self.within_patch = nn.Embedding(self.voxels_per_patch**2, self.width)
-        self.height = nn.Embedding(config.occupancy_grid[2], self.width)
-        self.features = VoxelFeatureProjection(config.bev_channels, self.width) if config.use_feature_grounding else None
-        # Training only: the voxel's class read from the LLM's last hidden state at </OCC> (train.grounding_loss),
-        # so the model learns to work out the answer where the evidence is before it learns to carry it on.
-        self.probe = nn.Linear(self.width, config.num_classes) if config.use_feature_grounding else None
-
-    def forward(self, voxels: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
-        """Grid indices [N, 3] (long), and with feature grounding F_out at each one's BEV cell [N, C] → [N, C_l]."""
-        p = self.voxels_per_patch
-        i, j, k = voxels.unbind(dim=1)
-        place = sincos_embedding(i // p, j // p, self.width).to(self.height.weight)
-        grounding = place + self.within_patch((i % p) * p + j % p) + self.height(k)
-        if self.features is None or cells is None:
-            return grounding
-        return grounding + self.features(cells.to(grounding.dtype))

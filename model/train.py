@@ -32,13 +32,18 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
-from transformers import DynamicCache
 
+from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS
+
+from . import prompts
 from .checkpoint import DEFAULT_DIR, build_model, load_model
 from .config import DrivePIConfig
-from .drivepi import DrivePI, row_scenes
+from .drivepi import DrivePI, DrivePIOutput, PrefixState, row_scenes
+from .grounding import plan_action
+from .heads import DenseTargets
 from .losses import LM_IGNORE_INDEX, total_loss
 from .preprocess import SceneBatch, preprocess
 from .tokenizer import load_tokenizer
@@ -48,11 +53,8 @@ from .world.files import scene_seed
 
 STAGES = ("encoder", "align", "finetune", "text")
 ALL_TASKS = frozenset({"dense", "status", "class", "action", "trajectory", "caption"})
-STAGE_TASKS = {"encoder": frozenset({"dense"}), "align": frozenset({"caption"}), "finetune": ALL_TASKS, "text": ALL_TASKS}
-# Stages whose dense losses stop at the LLM's output: its layers learn from the text alone (the heads,
-# BEV decoder and skip still learn). Measured on the tiny model, the dense terms' gradients are 6× the
-# text's (norms 5.6 occ, 5.4 flow, 0.9 lm), so in `finetune` the text's conditional signal drowns.
-TEXT_ONLY_LLM = frozenset({"text"})
+STAGE_TASKS = {"encoder": frozenset({"dense"}), "align": frozenset({"caption"}), "finetune": ALL_TASKS,
+               "text": ALL_TASKS - {"dense"}}
 
 
 @dataclass
@@ -70,6 +72,12 @@ class TrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     questions_per_scene: int = 12  # QA pairs trained per scene and step (status and class mostly)
+    # The text stage: cached prefixes of this many training scenes, rows per scene and step by task
+    # (plus the heads' answer where it differs from the truth), scenes per step.
+    text_scenes: int = 400
+    text_mix: dict[str, int] = field(default_factory=lambda: {"status": 6, "class": 6, "action": 2,
+                                                              "trajectory": 1, "caption": 1})
+    text_batch_size: int = 4
     checkpoint_every: int = 50
     threads: int = 1
     loader_workers: int = 1
@@ -133,32 +141,54 @@ def collate(samples: list[Sample]) -> list[Sample]:
     return samples  # scenes are joined in the step, with SceneBatch.collate
 
 
-def encode_qa(model: DrivePI, records: list[dict], count: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """``count`` QA records → right-padded token ids [count, L] and labels (answers only) [count, L]."""
-    tokenizer = model.tokenizer
-    end = tokenizer.convert_tokens_to_ids("<|im_end|>")
-    picks = [records[i] for i in rng.choice(len(records), size=count, replace=len(records) < count)]
-    rows, targets = [], []
-    for record in picks:
-        question = model.question_ids(record["question"])
-        answer = tokenizer(record["answer"], add_special_tokens=False).input_ids + [end]
-        rows.append(question + answer)
+@dataclass
+class TextRow:
+    """One question + answer row to train on; ``weight`` scales its answer's loss (class balance)."""
+
+    question: str
+    answer: str
+    weight: float = 1.0
+
+
+def encode_rows(model: DrivePI, rows: list[TextRow]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rows → right-padded token ids [R, L], labels (answers only) [R, L], answer slots [R] and weights [R].
+
+    Answers are tokenised as the model meets them at inference (``PromptLayout.answer_ids``: cut where the
+    heads write), so a trajectory's cue ends a token exactly where the writer takes over.
+    """
+    layout, pad = model.layout, model.tokenizer.pad_token_id
+    ids_rows, targets, slots = [], [], []
+    for row in rows:
+        question, answer = layout.question_ids(row.question), layout.answer_ids(row.answer)
+        ids_rows.append(question + answer)
         targets.append([LM_IGNORE_INDEX] * len(question) + answer)
-    length = max(len(r) for r in rows)
-    ids = torch.full((count, length), tokenizer.pad_token_id, dtype=torch.long)
-    labels = torch.full((count, length), LM_IGNORE_INDEX, dtype=torch.long)
-    for i, (row, target) in enumerate(zip(rows, targets)):
+        slots.append(len(question) - 1)
+    length = max(len(r) for r in ids_rows)
+    ids = torch.full((len(rows), length), pad, dtype=torch.long)
+    labels = torch.full((len(rows), length), LM_IGNORE_INDEX, dtype=torch.long)
+    for i, (row, target) in enumerate(zip(ids_rows, targets)):
         ids[i, : len(row)], labels[i, : len(target)] = torch.tensor(row), torch.tensor(target)
-    return ids, labels
+    return ids, labels, torch.tensor(slots), torch.tensor([row.weight for row in rows])
 
 
-def sequence_lm_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy averaged per answer, then over answers: a "Yes." weighs as much as a caption."""
+def sequence_lm_loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Cross-entropy averaged per answer, then over answers (weighted): a "Yes." weighs as much as a caption."""
     shift_logits, shift_labels = logits[:, :-1].float(), labels[:, 1:]
     per_token = F.cross_entropy(shift_logits.transpose(1, 2), shift_labels, ignore_index=LM_IGNORE_INDEX,
                                 reduction="none")  # (K, L−1)
     supervised = (shift_labels != LM_IGNORE_INDEX).float()
-    return ((per_token * supervised).sum(1) / supervised.sum(1).clamp(min=1)).mean()
+    per_answer = (per_token * supervised).sum(1) / supervised.sum(1).clamp(min=1)
+    if weights is None:
+        return per_answer.mean()
+    weights = weights.to(per_answer)
+    return (per_answer * weights).sum() / weights.sum()
+
+
+def sample_rows(records: list[dict], tasks: frozenset[str], count: int, rng: np.random.Generator) -> list[TextRow]:
+    """``count`` reference rows of one scene's QA records of ``tasks`` (with replacement when there are fewer)."""
+    chosen = [r for r in records if r["task"] in tasks]
+    picks = rng.choice(len(chosen), size=count, replace=len(chosen) < count)
+    return [TextRow(chosen[i]["question"], chosen[i]["answer"]) for i in picks]
 
 
 # ---------------------------------------------------------------------------------------------- steps
@@ -166,48 +196,39 @@ def sequence_lm_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor
 
 def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], questions: int,
                   rng: np.random.Generator, dense_through_llm: bool = True) -> dict[str, torch.Tensor]:
-    """Loss terms of one batch: one prefix forward, the dense heads, and K answers per scene.
+    """Loss terms of one batch of world scenes: ``DrivePI.forward`` with the dense targets and K answers per scene.
 
     ``dense_through_llm=False`` stops the dense losses' gradients at the LLM's vision hidden states.
     """
     device = model.device
     batch = SceneBatch.collate([s.batch for s in samples]).to(device)
-    tokens, bev = model.scene_tokens(batch)
-    embeds = model.prefix_embeddings(tokens)
+    targets = None
+    if "dense" in tasks:
+        targets = DenseTargets(torch.stack([s.labels for s in samples]).long().to(device),
+                               torch.stack([s.flow for s in samples]).to(device),
+                               torch.stack([s.steps for s in samples]).to(device))
     text_tasks = tasks - {"dense"}
-    cache = DynamicCache(config=model.config.text_config) if text_tasks else None
-    out = model.llm(inputs_embeds=embeds, cache=cache, use_cache=cache is not None,
-                    output_hidden_states=model.layer_weights is not None)
-    terms: dict[str, torch.Tensor] = {}
-    vision = model.head_features(out.last_hidden_state, out.hidden_states)
-    features = model.bev_decoder(vision if dense_through_llm else vision.detach(), bev) if "dense" in tasks else None
-    if features is not None:
-        labels = torch.stack([s.labels for s in samples]).long().to(device)
-        occupancy = model.heads["occupancy"].loss(model.heads["occupancy"](features), labels)
-        terms.update({f"occ/{k}": v for k, v in occupancy.items() if k != "occ"})
-        terms["occ"] = occupancy["occ"]
-        flow = torch.stack([s.flow for s in samples]).to(device)
-        terms["flow"] = model.heads["flow"].loss(model.heads["flow"](features), flow, labels)
-        terms["action"] = model.heads["action"].loss(features, batch.ego, batch.ego_mask, batch.command,
-                                                     torch.stack([s.steps for s in samples]).to(device))
+    ids = slots = labels = None
     if text_tasks:
-        encoded = [encode_qa(model, [r for r in s.qa if r["task"] in text_tasks], questions, rng) for s in samples]
-        length = max(ids.shape[1] for ids, _ in encoded)
-        pad = model.tokenizer.pad_token_id
-        ids = torch.cat([F.pad(i, (0, length - i.shape[1]), value=pad) for i, _ in encoded]).to(device)  # (B·K, L)
-        labels = torch.cat([F.pad(t, (0, length - t.shape[1]), value=LM_IGNORE_INDEX) for _, t in encoded]).to(device)
-        # Right padding needs no attention mask: pads come after every real token of their row.
-        cache.batch_repeat_interleave(questions)
-        def scene_features() -> torch.Tensor:  # F_out of the scenes, for feature grounding
-            return model.bev_decoder(vision, bev) if features is None or not dense_through_llm else features
+        rows = [row for s in samples for row in sample_rows(s.qa, text_tasks, questions, rng)]
+        ids, labels, slots, _ = encode_rows(model, rows)
+        ids, labels, slots = ids.to(device), labels.to(device), slots.to(device)
+    output = model(batch, ids, slots, targets, detach_dense=not dense_through_llm)
+    terms = dict(output.losses)
+    if text_tasks:
+        terms.update(text_terms(model, output, ids, labels, None,
+                                torch.stack([s.labels for s in samples]).long().to(device)))
+    return terms
 
-        text = model.llm(inputs_embeds=model.text_embeddings(ids, scene_features), cache=cache, use_cache=True)
-        terms["lm"] = sequence_lm_loss(model.lm_head(text.last_hidden_state), labels)
-        if model.grounding is not None and model.grounding.probe is not None:
-            truth = torch.stack([s.labels for s in samples]).long().to(device)
-            grounding = grounding_loss(model, ids, text.last_hidden_state, truth)
-            if grounding is not None:
-                terms["ground"] = grounding
+
+def text_terms(model: DrivePI, output: DrivePIOutput, ids: torch.Tensor, labels: torch.Tensor,
+               weights: torch.Tensor | None, truth: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    """The LM term of a forward's text rows, and the grounding probe's where the model has one and truth is known."""
+    terms = {"lm": sequence_lm_loss(output.lm_logits, labels, weights)}
+    if truth is not None and model.grounding is not None and model.grounding.probe is not None:
+        grounding = grounding_loss(model, ids, output.text_hidden, truth)
+        if grounding is not None:
+            terms["ground"] = grounding
     return terms
 
 
@@ -219,12 +240,156 @@ def grounding_loss(model: DrivePI, ids: torch.Tensor, hidden: torch.Tensor, labe
     it the answer has to learn, at once, to compute the answer at ``</OCC>`` and to read it from there,
     and neither gets a gradient until the other exists: the status answers sat at "Yes." for 900 steps.
     """
-    rows, cols, voxels = model.written_positions(ids)
+    rows, cols, voxels = model.layout.written_positions(ids)
     if not len(rows):
         return None
     i, j, k = voxels.unbind(dim=1)
     logits = model.grounding.probe(hidden[rows, cols])  # (N, classes)
     return F.cross_entropy(logits.float(), labels[row_scenes(rows, ids.shape[0], labels.shape[0]), i, j, k])
+
+
+# ---------------------------------------------------------------------------------------------- text stage
+
+
+class PrefixCache:
+    """World scenes' prefix states on disk (safetensors, one file per scene, with its QA records beside it).
+
+    The text stage trains only text-side parts, so a scene's prefix never changes during it: it is
+    computed once, here, and every epoch then costs only the question rows' forward and backward.
+    """
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+
+    def path(self, index: int) -> Path:
+        return self.directory / f"scene_{index:06d}.safetensors"
+
+    def __len__(self) -> int:
+        return len(list(self.directory.glob("scene_*.safetensors"))) if self.directory.is_dir() else 0
+
+    def build(self, model: DrivePI, seed: int, count: int, workers: int) -> None:
+        """Encode scenes ``0 … count−1`` of the training world (resuming where a killed build stopped)."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        start = len(self)
+        if start >= count:
+            return
+        stream = WorldStream(model.config, seed, start, TEXT_QA)
+        loader = DataLoader(stream, batch_size=None, num_workers=workers, prefetch_factor=2 if workers else None)
+        for index, sample in zip(range(start, count), loader):
+            prefix = model.encode(sample.batch)
+            tensors = {"vision_hidden": prefix.vision_hidden, "ego": prefix.ego, "ego_mask": prefix.ego_mask,
+                       "command": prefix.command, **({"bev": prefix.bev} if prefix.bev is not None else {})}
+            for layer, (k, v) in enumerate(zip(prefix.keys, prefix.values)):
+                tensors[f"keys.{layer}"], tensors[f"values.{layer}"] = k, v
+            partial = self.path(index).with_suffix(".partial")
+            save_file({name: t.contiguous().cpu() for name, t in tensors.items()}, str(partial),
+                      metadata={"qa": json.dumps(sample.qa)})
+            partial.rename(self.path(index))
+            print(f"\rprefix cache: {index + 1}/{count} scenes", end="", file=sys.stderr, flush=True)
+        print(file=sys.stderr)
+
+    def load(self, index: int, device: torch.device) -> tuple[PrefixState, list[dict]]:
+        with safe_open(str(self.path(index)), framework="pt") as handle:
+            qa = json.loads(handle.metadata()["qa"])
+            t = {name: handle.get_tensor(name).to(device) for name in handle.keys()}
+        layers = range(sum(name.startswith("keys.") for name in t))
+        state = PrefixState([t[f"keys.{i}"] for i in layers], [t[f"values.{i}"] for i in layers], t["vision_hidden"],
+                            t["ego"], t["ego_mask"], t["command"], t.get("bev"))
+        return state, qa
+
+
+# QA drawn per cached scene: many positions, so epochs over the same scenes still ask new questions.
+TEXT_QA = QAConfig(num_status=32, num_class=32)
+SHORT_TASKS = ("status", "class", "action")  # answers of a few tokens, batched apart from the long ones
+LONG_TASKS = ("trajectory", "caption")
+
+
+def action_weights(counts: np.ndarray) -> np.ndarray:
+    """Per-action loss weights from label counts: inverse frequency, mean 1 over the data, clipped to [0.25, 8]."""
+    frequency = counts / max(1, counts.sum())
+    weights = np.where(counts > 0, 1.0 / np.maximum(frequency * len(counts), 1e-9), 1.0)
+    return np.clip(weights, 0.25, 8.0)
+
+
+def text_stage_rows(model: DrivePI, prefix: PrefixState, qa: list[list[dict]], mix: dict[str, int],
+                    weights: np.ndarray, noise: torch.Tensor,
+                    rng: np.random.Generator) -> tuple[list[TextRow], list[TextRow]]:
+    """Short and long rows for B cached scenes: the data engine's answers, and the heads' own where they differ.
+
+    The head rows are the text-vs-head consistency term: trained on the truth alone, the text would learn
+    where the heads tend to be wrong and contradict the occupancy route; with both, its greedy answer
+    follows the heads (each disagreement counts 1 for the heads' answer against at most 1 for another).
+    Trajectory answers are the plan's own (the writer puts the plan's numbers there at inference), and
+    a class answer's velocity is the flow head's, for the same reason.
+    """
+    with torch.no_grad():
+        inputs = model.head_inputs(prefix)
+        steps = model.heads["action"](inputs, 1, noise=noise)[:, 0].float()  # (B, 6, 2)
+        implied = plan_action(steps.cumsum(dim=1)).tolist()
+    picks = []
+    for scene, records in enumerate(qa):
+        for task, count in mix.items():
+            chosen = [r for r in records if r["task"] == task]
+            if chosen and count:
+                picks += [(scene, chosen[i]) for i in rng.choice(len(chosen), size=count, replace=len(chosen) < count)]
+    positioned = [(scene, record) for scene, record in picks if record["task"] in ("status", "class")]
+    readout = None
+    if positioned:
+        voxels = torch.tensor([prompts.parse_positions(r["question"])[-1] for _, r in positioned], device=model.device)
+        scenes = torch.tensor([scene for scene, _ in positioned], device=model.device)
+        with torch.no_grad():
+            readout = model.read_voxels(inputs, scenes, voxels)
+    at = {id(record): n for n, (_, record) in enumerate(positioned)}
+    short: list[list[TextRow]] = [[] for _ in qa]
+    long: list[list[TextRow]] = [[] for _ in qa]
+    for scene, record in picks:
+        task, question = record["task"], record["question"]
+        if task == "trajectory":
+            long[scene].append(TextRow(question, prompts.format_trajectory(
+                [(float(dx), float(dy)) for dx, dy in steps[scene].tolist()])))
+            continue
+        if task == "caption":
+            long[scene].append(TextRow(question, record["answer"]))
+            continue
+        if task == "action":
+            truth, head = prompts.parse_action(record["answer"]), implied[scene]
+            rows = [TextRow(question, record["answer"], float(weights[truth]))]
+            if head != truth:
+                rows.append(TextRow(question, prompts.format_action(head), float(weights[head])))
+        else:
+            n = at[id(record)]
+            label, flow = int(readout.label[n]), tuple(float(v) for v in readout.flow[n].tolist())
+            if task == "status":
+                truth_text, head_text = record["answer"], prompts.format_status(label != FREE_LABEL)
+            else:
+                truth_label = prompts.parse_class(record["answer"]).label
+                truth_text, head_text = prompts.format_class(truth_label, *flow), prompts.format_class(label, *flow)
+            rows = [TextRow(question, truth_text)] + ([TextRow(question, head_text)] if head_text != truth_text else [])
+        short[scene] += rows
+    # Every scene needs as many rows as the others (row layout scene by scene): repeat some of its own.
+    def even(groups: list[list[TextRow]]) -> list[TextRow]:
+        size = max(len(g) for g in groups)
+        return [row for g in groups for row in g + [g[i] for i in rng.integers(len(g), size=size - len(g))]] if size else []
+
+    return even(short), even(long)
+
+
+def text_stage_step(model: DrivePI, prefix: PrefixState, qa: list[list[dict]], mix: dict[str, int],
+                    weights: np.ndarray, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """Loss terms of one text-stage batch of cached scenes: one forward per row length group, same prefix."""
+    noise = torch.randn(prefix.batch_size, 1, NUM_WAYPOINTS, 2, device=model.device)
+    groups = text_stage_rows(model, prefix, qa, mix, weights, noise, rng)
+    terms: dict[str, torch.Tensor] = {}
+    total_rows = sum(len(rows) for rows in groups)
+    for name, rows in zip(("lm", "lm_long"), groups):
+        if not rows:
+            continue
+        ids, labels, slots, row_weights = (t.to(model.device) for t in encode_rows(model, rows))
+        output = model(prefix, ids, slots, noise=noise)
+        # Each group's share of the rows, so the LM term is the mean over all rows of the step.
+        terms[name] = sequence_lm_loss(output.lm_logits, labels, row_weights) * (len(rows) / total_rows)
+    terms["lm"] = terms.pop("lm", 0.0) + terms.pop("lm_long", 0.0)
+    return terms
 
 
 def trainable_parameters(model: DrivePI, stage: str) -> list[torch.nn.Parameter]:
@@ -236,6 +401,9 @@ def trainable_parameters(model: DrivePI, stage: str) -> list[torch.nn.Parameter]
         chosen = list(model.projector.parameters())
         if model.ego_embed is not None:
             chosen += list(model.ego_embed.parameters())
+    elif stage == "text":  # the text side only: every dense output stays exactly what it was
+        parts = [model.text_adapter, model.head_readout, model.answer_slot, model.grounding]
+        chosen = [p for part in parts if part is not None for p in part.parameters()]
     else:
         encoder = {id(p) for p in model.encoder.parameters()}
         chosen = [p for p in model.parameters() if id(p) not in encoder]
@@ -291,16 +459,11 @@ class Trainer:
         (self.out_dir / "train_config.json").write_text(json.dumps(asdict(config), indent=2))
         start = self.state["step"]
         self._forget_steps_after(start)
-        stream = WorldStream(model.config, config.seed, start * config.batch_size, QAConfig())
-        loader = DataLoader(stream, batch_size=config.batch_size, collate_fn=collate, num_workers=config.loader_workers,
-                            prefetch_factor=2 if config.loader_workers else None, persistent_workers=False)
         progress = _progress_bar(config.total_steps, start)
         optimizer, current_stage = None, None
         model.train()
         step = start
-        for samples in loader:
-            if step >= config.total_steps:
-                break
+        for samples in self._batches(start):
             stage, stage_step, stage_length = self.stage_at(step)
             if stage != current_stage:
                 optimizer = torch.optim.AdamW(trainable_parameters(model, stage), lr=config.lr[stage],
@@ -315,8 +478,11 @@ class Trainer:
             # step too, or a resumed run would not repeat the uninterrupted one.
             torch.manual_seed(int(rng.integers(1 << 62)))
             started = time.perf_counter()
-            terms = training_step(model, samples, STAGE_TASKS[stage], config.questions_per_scene, rng,
-                                  dense_through_llm=stage not in TEXT_ONLY_LLM)
+            if stage == "text":
+                prefix, qa = samples
+                terms = text_stage_step(model, prefix, qa, config.text_mix, self.action_weights, rng)
+            else:
+                terms = training_step(model, samples, STAGE_TASKS[stage], config.questions_per_scene, rng)
             loss = total_loss(terms)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -334,6 +500,32 @@ class Trainer:
         plot_losses(self.log_path, self.out_dir / "loss.png")
         model.eval()
         return model
+
+    def _batches(self, start: int) -> Iterator[Any]:
+        """Each step's input from ``start`` on: world scenes for the world stages, then cached prefixes."""
+        config = self.config
+        world_steps = sum(n for name, n in config.stages if name != "text")
+        if start < world_steps:
+            stream = WorldStream(self.model.config, config.seed, start * config.batch_size, QAConfig())
+            loader = DataLoader(stream, batch_size=config.batch_size, collate_fn=collate,
+                                num_workers=config.loader_workers,
+                                prefetch_factor=2 if config.loader_workers else None, persistent_workers=False)
+            yield from (samples for _, samples in zip(range(start, world_steps), loader))
+        if config.total_steps <= max(start, world_steps):
+            return
+        cache = PrefixCache(self.out_dir / "prefixes")
+        with torch.no_grad():
+            cache.build(self.model, config.seed + 1, config.text_scenes, config.loader_workers)  # scenes of their own
+        counts = np.zeros(len(prompts.ACTIONS))
+        scene_qa = [cache.load(index, torch.device("cpu"))[1] for index in range(config.text_scenes)]
+        for records in scene_qa:
+            counts[[prompts.parse_action(r["answer"]) for r in records if r["task"] == "action"]] += 1
+        self.action_weights = action_weights(counts)
+        for step in range(max(start, world_steps), config.total_steps):
+            picks = np.random.default_rng([config.seed, step, 1]).choice(config.text_scenes, config.text_batch_size,
+                                                                        replace=False)
+            states = [cache.load(int(index), self.model.device)[0] for index in picks]
+            yield PrefixState.concat(states), [scene_qa[int(index)] for index in picks]
 
     def _forget_steps_after(self, step: int) -> None:
         """Drop log records past the checkpoint: a killed run logged steps it will now train again."""

@@ -12,6 +12,9 @@ engine writes it) or the typed truth. Accuracies are reported in percent; NaN fo
 - trajectory: per-step (dx, dy) displacements are summed to cumulative waypoints and scored with
   the planning L2 (``planning.py``); an unparseable answer is scored as standing still (all zeros) and
   ``parsed`` reports the share that parsed;
+- text vs head agreement: the answer says what the model's own heads say for the same question (the
+  occupancy label at the asked voxel, the action the plan implies, the plan's waypoints within 5 cm,
+  the flow head's velocity to the written precision) — an answer can be wrong and still agree;
 - exact match, nuScenes-QA style: normalised strings are equal. The normalisation follows the VQA
   answer processing that nuScenes-QA's accuracy uses: lower case, punctuation dropped, articles
   removed, number words 0–10 as digits, whitespace collapsed.
@@ -32,7 +35,7 @@ import numpy as np
 
 from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS
 
-from ..prompts import ClassAnswer, parse_action, parse_class, parse_status, parse_trajectory
+from ..prompts import ACTION_NAMES, ClassAnswer, parse_action, parse_class, parse_status, parse_trajectory
 from .planning import PlanningAccumulator
 
 TASKS = ("status", "class", "action", "trajectory", "exact")
@@ -84,6 +87,54 @@ def flow_error(predictions: Sequence[str], references: Sequence[str | ClassAnswe
         if truth.label != FREE_LABEL and answer is not None and answer.label == truth.label:
             errors.append(math.hypot(answer.vx - truth.vx, answer.vy - truth.vy))
     return float(np.mean(errors)) if errors else math.nan
+
+
+def class_occupancy_accuracy(predictions: Sequence[str], references: Sequence[str | ClassAnswer | int]) -> float:
+    """Occupied-or-free accuracy (%) read from class answers: a named object against an occupied truth."""
+    _check_lengths(predictions, references)
+    truths = [_class_reference(r, i) for i, r in enumerate(references)]
+    answers = [parse_class(p) for p in predictions]
+    return _percent([a is not None and (a.label == FREE_LABEL) == (t.label == FREE_LABEL) for a, t in zip(answers, truths)])
+
+
+def action_accuracy_by_class(predictions: Sequence[str], references: Sequence[str | int]) -> dict[str, float]:
+    """Safe-action accuracy (%) per true action (``action/<name>``), NaN for an action never asked."""
+    _check_lengths(predictions, references)
+    truths = [int(_reference(r, parse_action, "action", i)) for i, r in enumerate(references)]
+    return {f"action/{name}": _percent([parse_action(p) == t for p, t in zip(predictions, truths) if t == index])
+            for index, name in enumerate(ACTION_NAMES)}
+
+
+TRAJECTORY_AGREEMENT_M = 0.05  # a text trajectory agrees with the plan when every waypoint is this close
+FLOW_AGREEMENT = 0.0051  # m/s: the flow head's velocity written to two decimals
+
+
+def agreement(task: str, predictions: Sequence[str], heads: Sequence[str]) -> float:
+    """Text vs head agreement (%): each answer against the heads' own answer (``grounding.head_answer_text``).
+
+    status, action: the parsed answers are equal; class: the same label; flow: a class answer naming the
+    heads' object states their velocity; trajectory: every waypoint within 5 cm of the plan's.
+    """
+    _check_lengths(predictions, heads)
+    agreed = []
+    for prediction, head in zip(predictions, heads):
+        if task == "status":
+            agreed.append(parse_status(prediction) is parse_status(head))
+        elif task == "action":
+            agreed.append(parse_action(prediction) == parse_action(head))
+        elif task in ("class", "flow"):
+            answer, truth = parse_class(prediction), parse_class(head)
+            if task == "class":
+                agreed.append(answer is not None and answer.label == truth.label)
+            elif truth.label != FREE_LABEL and answer is not None and answer.label == truth.label:
+                agreed.append(math.hypot(answer.vx - truth.vx, answer.vy - truth.vy) <= FLOW_AGREEMENT * math.sqrt(2))
+        elif task == "trajectory":
+            waypoints, plan = text_waypoints(prediction), text_waypoints(head)
+            agreed.append(waypoints is not None and bool(
+                np.linalg.norm(waypoints - plan, axis=1).max() <= TRAJECTORY_AGREEMENT_M))
+        else:
+            raise ValueError(f"no agreement for task {task!r}")
+    return _percent(agreed)
 
 
 def _class_reference(reference: str | ClassAnswer | int, index: int) -> ClassAnswer:
@@ -161,14 +212,18 @@ class QAAccumulator:
 
     def __init__(self) -> None:
         self.samples: dict[str, tuple[list[str], list[object]]] = {task: ([], []) for task in TASKS}
+        self.heads: dict[str, tuple[list[str], list[str]]] = {task: ([], []) for task in TASKS}
 
-    def update(self, task: str, prediction: str, reference: object) -> None:
-        """Add one answer; ``task`` is one of ``TASKS``."""
+    def update(self, task: str, prediction: str, reference: object, head: str | None = None) -> None:
+        """Add one answer; ``task`` is one of ``TASKS``; ``head`` the heads' own answer, for the agreement."""
         if task not in self.samples:
             raise ValueError(f"task must be one of {list(TASKS)}, got {task!r}")
         predictions, references = self.samples[task]
         predictions.append(prediction)
         references.append(reference)
+        if head is not None:
+            self.heads[task][0].append(prediction)
+            self.heads[task][1].append(head)
 
     def compute(self) -> dict[str, float]:
         """Metrics of the tasks that have answers: ``status_accuracy``, ``class_accuracy``,
@@ -181,13 +236,20 @@ class QAAccumulator:
                 out["status_accuracy"] = status_accuracy(predictions, references)  # type: ignore[arg-type]
             elif task == "class":
                 out["class_accuracy"] = class_accuracy(predictions, references)  # type: ignore[arg-type]
+                out["class_occupied_accuracy"] = class_occupancy_accuracy(predictions, references)  # type: ignore[arg-type]
                 out["flow_error"] = flow_error(predictions, references)  # type: ignore[arg-type]
             elif task == "action":
                 out["action_accuracy"] = action_accuracy(predictions, references)  # type: ignore[arg-type]
+                out.update(action_accuracy_by_class(predictions, references))  # type: ignore[arg-type]
             elif task == "trajectory":
                 for key, value in trajectory_l2(predictions, references).items():  # type: ignore[arg-type]
                     out[f"trajectory/{key}"] = value
             else:
                 out["exact_match"] = exact_match_accuracy(predictions, references)  # type: ignore[arg-type]
             out[f"num/{task}"] = float(len(predictions))
+            answers, heads = self.heads[task]
+            if answers:
+                out[f"agreement/{task}"] = agreement(task, answers, heads)
+                if task == "class":
+                    out["agreement/flow"] = agreement("flow", answers, heads)
         return out

@@ -27,6 +27,7 @@ import numpy as np
 from drivepi.clients.wire import Scene
 from drivepi.model.drivepi import DrivePI, PrefixState
 from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
+from drivepi.model.grounding import AnswerWriter
 from drivepi.model.preprocess import preprocess
 
 from .errors import BatchFailed, DeadlineExceeded, Draining, EngineError, SceneNotFound
@@ -190,7 +191,7 @@ class Engine:
     async def generate(self, scene_id: str, question: str, params: SamplingParams = SamplingParams(),
                        deadline: float | None = None) -> TokenStream:
         """Start an answer; iterate the returned stream for tokens (its ``result`` holds the end)."""
-        question_ids = self.model.question_ids(question)
+        question_ids = self.model.layout.question_ids(question)
         limit = self.model.config.text_config.max_position_embeddings
         submitted = time.monotonic()
         prefix = await self.prefix(scene_id, deadline)
@@ -342,9 +343,10 @@ class Engine:
         started = sequence.started = time.monotonic()
         self.observer.on_queue_time("decode", started - sequence.submitted)
         try:
-            cache, logits = self.runner.start(sequence)
+            cache, logits, facts = self.runner.start(sequence)
             sequence.sampler = TokenSampler(sequence.params)
-            sequence.text = SequenceText(self.model.tokenizer, sequence.params, self.model.stop_ids)
+            sequence.text = SequenceText(self.model.tokenizer, sequence.params, self.model.layout.stop_ids)
+            sequence.writer = AnswerWriter(self.model.tokenizer, facts)
             self.batch.add(sequence, cache)
         except Exception as exc:
             log.exception("question prefill failed")
@@ -360,9 +362,10 @@ class Engine:
         """Sample and emit one token; False once the sequence is finished (result or error sent)."""
         text = sequence.text
         try:
-            token = sequence.sampler.sample(logits)
+            token = sequence.writer.next(sequence.sampler, logits)
             index = len(text.token_ids)
             piece = text.add(token)
+            sequence.writer.observe(text.text)
         except Exception as exc:  # e.g. NaN logits under top-p: this sequence fails, not the worker
             log.exception("sampling failed")
             sequence.fail(BatchFailed(f"sampling failed: {exc}"))

@@ -11,6 +11,7 @@ from typing import Any
 
 from drivepi.model.drivepi import PrefixState
 from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
+from drivepi.model.grounding import AnswerWriter
 from drivepi.model.preprocess import SceneBatch
 
 from .errors import Cancelled, EngineError
@@ -119,6 +120,7 @@ class Sequence(WorkItem):
     stream: TokenStream | None = None
     sampler: TokenSampler | None = None
     text: SequenceText | None = None
+    writer: AnswerWriter | None = None
     last_token: int = -1
     last_token_time: float = 0.0
 

@@ -13,6 +13,8 @@ import torch
 from transformers import DynamicCache
 
 from drivepi.model.drivepi import DrivePI, PrefixState
+from drivepi.model.generation import plan_seed
+from drivepi.model.grounding import RowFacts
 from drivepi.model.preprocess import SceneBatch
 
 from .requests import HeadsItem, PrefillItem, Sequence
@@ -114,11 +116,13 @@ class ModelRunner:
         return self.model.plan(item.prefix, item.num_samples, item.seed)[0].float().cpu().numpy()
 
     @torch.inference_mode()
-    def start(self, sequence: Sequence) -> tuple[DynamicCache, torch.Tensor]:
-        """The question's forward over a copy of its scene's prefix KV; logits [V] of its first token."""
+    def start(self, sequence: Sequence) -> tuple[DynamicCache, torch.Tensor, RowFacts]:
+        """The question's forward over a copy of its scene's prefix KV: the cache, first-token logits [V] and
+        what the heads say about the question (for the numbers they write into the answer)."""
         cache = sequence.prefix.cache()
-        ids = torch.tensor([sequence.question_ids], device=self.model.device)
-        return cache, self.model.decode_tokens(ids, cache, prefix=sequence.prefix)[0]
+        logits, facts = self.model.start_answer(sequence.prefix, sequence.question_ids, cache,
+                                                plan_seed(sequence.params))
+        return cache, logits, facts.row(0)
 
     @torch.inference_mode()
     def decode(self, batch: DecodeBatch) -> torch.Tensor:

@@ -59,7 +59,7 @@ def model_card(runtime) -> dict:
         "llm": {"hidden_size": text.hidden_size, "layers": text.num_hidden_layers, "heads": text.num_attention_heads,
                 "kv_heads": text.num_key_value_heads, "vocab_size": text.vocab_size},
         "vision_tokens": config.num_vision_tokens,
-        "prefix_tokens": int(model.prefix_ids.numel()),
+        "prefix_tokens": int(model.layout.prefix_ids.numel()),
         "grid": {"shape": list(GRID_SHAPE), "voxel_size": VOXEL_SIZE, "range_min": list(RANGE_MIN), "frame": "ego"},
         "classes": list(CLASSES),
         "free_label": FREE_LABEL,

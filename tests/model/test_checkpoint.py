@@ -65,7 +65,7 @@ def test_save_and_load_round_trip(model, scenes, tmp_path):
     for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(a, b), name
     assert comparable(loaded.config.to_dict()) == comparable(model.config.to_dict())
-    assert torch.equal(loaded.prefix_ids, model.prefix_ids)
+    assert torch.equal(loaded.layout.prefix_ids, model.layout.prefix_ids)
 
     original, restored = model.predict(scenes[:1], [QUESTION], 6)[0], loaded.predict(scenes[:1], [QUESTION], 6)[0]
     assert (original.occupancy == restored.occupancy).all()

@@ -9,9 +9,10 @@ import torch
 from drivepi.clients.wire import FREE_LABEL, GRID_SHAPE, Camera, Scene, WireError
 from drivepi.model import DrivePIConfig, Prediction, prompts
 from drivepi.model.checkpoint import DEFAULT_DIR, build_model
-from drivepi.model.drivepi import PrefixState
-from drivepi.model.generation import SamplingParams
-from drivepi.model.losses import flow_loss, lm_loss, occupancy_loss
+from drivepi.model.drivepi import PrefixState, plan_noise
+from drivepi.model.generation import DEFAULT_PLAN_SEED, SamplingParams
+from drivepi.model.heads import DenseTargets, HeadInputs
+from drivepi.model.losses import lm_loss
 from drivepi.model.preprocess import SceneBatch, preprocess
 from drivepi.model.tokenizer import load_tokenizer
 
@@ -34,11 +35,12 @@ def test_prefix_state_layout(model, prefix):
     config, text = model.config, model.config.text_config
     n = config.num_vision_tokens
     assert n == 400 and config.num_scene_tokens == n + 1
-    assert prefix.length == model.prefix_ids.numel()
+    layout = model.layout
+    assert prefix.length == layout.prefix_ids.numel()
     # [system tokens][<|vision|> × N, ego] and nothing after them: the question follows in the decode.
-    scene = (model.prefix_ids == config.vision_token_id).nonzero().flatten()
-    assert scene.tolist() == list(range(model.vision_start, model.vision_start + n + 1))
-    assert model.vision_start + n + 1 == prefix.length
+    scene = (layout.prefix_ids == config.vision_token_id).nonzero().flatten()
+    assert scene.tolist() == list(range(layout.vision_start, layout.vision_start + n + 1))
+    assert layout.vision_start + n + 1 == prefix.length
     assert prefix.vision_hidden.shape == (1, n, text.hidden_size)
     head_dim = text.hidden_size // text.num_attention_heads
     assert len(prefix.keys) == len(prefix.values) == text.num_hidden_layers
@@ -59,14 +61,20 @@ def test_head_outputs(model, prefix):
     assert torch.isfinite(heads.trajectory).all()
 
 
-def test_raw_head_outputs(model, scenes):
+def test_forward_output_and_loss_terms(model, scenes):
+    batch = preprocess(scenes[:1], model.config)
     with torch.no_grad():
-        out = model(preprocess(scenes[:1], model.config))
-    assert out["lm_logits"] is None
-    assert out["occupancy"].shape == (1, *GRID_SHAPE, 17)
-    assert out["flow"].shape == (1, *GRID_SHAPE, 2)
-    assert out["features"].shape == (1, model.config.bev_channels, model.config.bev_size, model.config.bev_size)
-    assert all(torch.isfinite(out[k]).all() for k in ("occupancy", "flow", "features"))
+        out = model(batch)
+        assert out.lm_logits is None and out.losses == {} and out.facts is None
+        assert out.features.shape == (1, model.config.bev_channels, model.config.bev_size, model.config.bev_size)
+        # The heads read what the forward gives them, and say what the serving path says.
+        inputs = HeadInputs(out.features, batch.ego, batch.ego_mask, batch.command)
+        labels = model.heads["occupancy"].decode(model.heads["occupancy"](inputs), inputs)
+        assert torch.equal(labels, model.dense_heads(encode(model, scenes[:1]))[0])
+        targets = DenseTargets(labels.long(), torch.zeros(1, *GRID_SHAPE, 2), torch.zeros(1, 6, 2))
+        terms = model(batch, targets=targets).losses
+    assert {"occ", "occ/focal", "occ/geo_scal", "occ/sem_scal", "occ/lovasz", "flow", "action"} == set(terms)
+    assert all(torch.isfinite(v) for v in terms.values())
 
 
 def test_trajectory_samples_are_seeded(model, prefix):
@@ -100,20 +108,21 @@ def test_predict(model, scenes):
 def test_cached_prefix_matches_full_forward(model, scenes, prefix):
     """Logits from prefix.cache() + question (+ each generated token) equal one full forward's."""
     result = model.generate(prefix, QUESTION, SamplingParams(max_new_tokens=4))
-    question = model.question_ids(QUESTION)
+    question = model.layout.question_ids(QUESTION)
     text = question + result.token_ids
     vocab = len(model.tokenizer)
 
     cache = prefix.cache()
     with torch.no_grad():
-        cached = [model.decode_tokens(torch.tensor([question]), cache)]
+        cached = [model.start_answer(prefix, question, cache)[0][None]]
         for token in result.token_ids[:-1]:
             cached.append(model.decode_tokens(torch.tensor([[token]]), cache))
-        full = model(preprocess(scenes[:1], model.config), torch.tensor([text]))["lm_logits"]
-    assert full.shape == (1, len(text) + 1, model.config.text_config.vocab_size)
+        slots = torch.tensor([len(question) - 1])
+        full = model(preprocess(scenes[:1], model.config), torch.tensor([text]), slots,
+                     noise=plan_noise(DEFAULT_PLAN_SEED, 1)).lm_logits
+    assert full.shape == (1, len(text), model.config.text_config.vocab_size)
     for step, logits in enumerate(cached):
-        # lm_logits[:, 0] is the last prefix position; after the question's L tokens comes position L.
-        position = len(question) + step
+        position = len(question) - 1 + step  # the answer slot predicts the first answer token
         assert max_diff(logits[0, :vocab], full[0, position, :vocab]) <= TOL, f"step {step}"
         if step < len(result.token_ids):
             assert int(logits[0].argmax()) == result.token_ids[step]
@@ -161,7 +170,7 @@ def test_generation_controls(model, prefix):
     assert a.token_ids == b.token_ids and a.text == b.text  # seeded sampling is reproducible
     assert a.generated_tokens <= 5 and a.finish_reason in ("length", "eos_token")
     assert "".join(pieces) == a.text
-    assert a.prompt_tokens == prefix.length + len(model.question_ids(QUESTION))
+    assert a.prompt_tokens == prefix.length + len(model.layout.question_ids(QUESTION))
     with pytest.raises(ValueError, match="single scene"):
         model.generate(PrefixState.concat([prefix, prefix]), QUESTION)
 
@@ -215,6 +224,13 @@ def test_bad_image_bytes_name_the_camera(model, scene_factory):
 NO_GRAD_EXPECTED: set[str] = {"grounding.probe.weight", "grounding.probe.bias"}
 
 
+def waits_for_its_zero_output(name: str) -> bool:
+    """Parts added at zero (the head readouts' and the adapter's output layers): the layers before them get a
+    gradient only once the output layer has moved off zero, which one backward pass does not do."""
+    return (name.startswith(("head_readout.mlp.0.", "answer_slot.mlp.0."))
+            or (name.startswith("text_adapter.") and ".down." in name))
+
+
 def test_gradients_reach_every_trainable_part(model, scenes):
     torch.manual_seed(0)
     config = DrivePIConfig.from_preset("tiny", use_hidden_weighting=True)
@@ -223,22 +239,17 @@ def test_gradients_reach_every_trainable_part(model, scenes):
     answer = model.tokenizer("Yes.", add_special_tokens=False).input_ids
     # A question naming a voxel, so the position grounding is on the path too.
     question = prompts.STATUS_QUESTION.format(pos=prompts.format_position(120, 87, 5))
-    text_ids = torch.tensor([model.question_ids(question) + answer])
+    question_ids = model.layout.question_ids(question)
+    text_ids = torch.tensor([question_ids + answer])
 
-    out = net(batch, text_ids)
     generator = torch.Generator().manual_seed(0)
     labels = torch.full((1, *GRID_SHAPE), FREE_LABEL, dtype=torch.long)
     occupied = torch.rand(labels.shape, generator=generator) < 0.05
     labels[occupied] = torch.randint(0, FREE_LABEL, (int(occupied.sum()),), generator=generator)
-    flow_target = torch.randn(1, *GRID_SHAPE, 2, generator=generator)
-    lm_labels = torch.cat([torch.tensor([[-100]]), text_ids], dim=1)  # position 0 is the last prefix token
-    target_steps = torch.tensor([[[2.0, 0.0]] * 6])
-    loss = (
-        occupancy_loss(out["occupancy"], labels, lovasz_max_voxels=50_000)["occ"]
-        + flow_loss(out["flow"], flow_target, labels)
-        + lm_loss(out["lm_logits"], lm_labels)
-        + net.heads["action"].loss(out["features"], batch.ego, batch.ego_mask, batch.command, target_steps)
-    )
+    targets = DenseTargets(labels, torch.randn(1, *GRID_SHAPE, 2, generator=generator), torch.tensor([[[2.0, 0.0]] * 6]))
+    out = net(batch, text_ids, torch.tensor([len(question_ids) - 1]), targets)
+    lm_labels = torch.cat([torch.full((1, len(question_ids)), -100), torch.tensor([answer])], dim=1)
+    loss = sum(out.losses[name] for name in ("occ", "flow", "action")) + lm_loss(out.lm_logits, lm_labels)
     assert torch.isfinite(loss)
     loss.backward()
 
@@ -246,27 +257,28 @@ def test_gradients_reach_every_trainable_part(model, scenes):
     assert net.layer_weights is not None and "layer_weights" in trainable
     assert any(name.startswith("encoder.camera.") for name in trainable)
     assert any(name.startswith("encoder.lidar.") for name in trainable)
-    missing = sorted(name for name, p in trainable.items() if p.grad is None or not p.grad.abs().sum() > 0)
+    assert any(name.startswith("text_adapter.") for name in trainable)
+    missing = sorted(name for name, p in trainable.items()
+                     if (p.grad is None or not p.grad.abs().sum() > 0) and not waits_for_its_zero_output(name))
     assert set(missing) == NO_GRAD_EXPECTED, f"no gradient reaches: {missing}"
 
 
 def test_written_positions_get_the_grounding_of_their_voxel(model, prefix):
-    def scene_features() -> torch.Tensor:
-        return model.bev_decoder(prefix.vision_hidden, prefix.bev)
+    layout, inputs = model.layout, model.head_inputs(prefix)
 
     def embeddings(position: tuple[int, int, int]) -> torch.Tensor:
         question = prompts.STATUS_QUESTION.format(pos=prompts.format_position(*position))
-        return model.text_embeddings(torch.tensor([model.question_ids(question)]), scene_features)[0]
+        return model.text_embeddings(torch.tensor([layout.question_ids(question)]), inputs)[0][0]
 
-    plain = model.llm.embed_tokens(torch.tensor([model.question_ids(prompts.ACTION_QUESTION)]))[0]
-    assert torch.equal(model.text_embeddings(torch.tensor([model.question_ids(prompts.ACTION_QUESTION)]))[0], plain)
+    action = torch.tensor([layout.question_ids(prompts.ACTION_QUESTION)])
+    assert torch.equal(model.text_embeddings(action)[0][0], model.llm.embed_tokens(action)[0])
     a, b = embeddings((123, 45, 6)), embeddings((150, 45, 6))
-    close = model.question_ids(prompts.STATUS_QUESTION.format(pos=prompts.format_position(123, 45, 6))).index(
-        model.occ_close_id)
+    close = layout.question_ids(prompts.STATUS_QUESTION.format(pos=prompts.format_position(123, 45, 6))).index(
+        layout.occ_close_id)
     changed = (a - b).abs().sum(-1).nonzero().flatten().tolist()
     # The numbers' own tokens differ, and the closing tag carries the place: nothing else moves.
     assert close in changed and all(i < close for i in changed if i != close)
-    assert torch.allclose(embeddings((200, 45, 6))[close], model.llm.embed_tokens(torch.tensor(model.occ_close_id)))
+    assert torch.allclose(embeddings((200, 45, 6))[close], model.llm.embed_tokens(torch.tensor(layout.occ_close_id)))
 
 
 def test_occupancy_never_fills_the_ego_car(model, prefix):
@@ -287,19 +299,21 @@ def test_feature_grounding_adds_f_out_of_the_written_voxels_cell():
     assert not net.grounding.features.weight.any()  # starts at zero: older checkpoints load unchanged
     torch.nn.init.normal_(net.grounding.features.weight, std=0.1)
     i, j, k = 123, 45, 6
-    ids = torch.tensor([net.question_ids(prompts.STATUS_QUESTION.format(pos=prompts.format_position(i, j, k)))])
-    close = ids[0].tolist().index(net.occ_close_id)
+    ids = torch.tensor([net.layout.question_ids(prompts.STATUS_QUESTION.format(pos=prompts.format_position(i, j, k)))])
+    close = ids[0].tolist().index(net.layout.occ_close_id)
+    ego = dict(ego=torch.zeros(1, 5), ego_mask=torch.zeros(1, dtype=torch.bool), command=torch.full((1,), 3))
     empty = torch.zeros(1, config.bev_channels, config.bev_size, config.bev_size)
+    # The head readout is zero at first too: this test sees the F_out projection alone.
     with torch.no_grad():
-        base = net.text_embeddings(ids, lambda: empty)
+        base = net.text_embeddings(ids, HeadInputs(empty, **ego))[0]
         elsewhere, here = empty.clone(), empty.clone()
         elsewhere[0, :, 10, 10] = 1.0
         here[0, :, i // 2, j // 2] = 1.0  # two voxels per BEV cell along x and y
-        assert torch.equal(net.text_embeddings(ids, lambda: elsewhere), base)
-        moved = net.text_embeddings(ids, lambda: here) - base
+        assert torch.equal(net.text_embeddings(ids, HeadInputs(elsewhere, **ego))[0], base)
+        moved = net.text_embeddings(ids, HeadInputs(here, **ego))[0] - base
     assert torch.allclose(moved[0, close], net.grounding.features.weight.sum(dim=1), atol=1e-5)
     assert not moved[0, :close].any() and not moved[0, close + 1 :].any()
-    with pytest.raises(ValueError, match="scene_features"):
+    with pytest.raises(ValueError, match="head inputs"):
         net.text_embeddings(ids)
-    # A question without a position never asks for the features (so decode steps skip the BEV decoder).
-    net.text_embeddings(torch.tensor([net.question_ids(QUESTION)]))
+    # A question without a position needs no scene (so decode steps skip the BEV decoder).
+    net.text_embeddings(torch.tensor([net.layout.question_ids(QUESTION)]))

@@ -76,7 +76,7 @@ def test_chat_template_matches_the_model_prompt(tokenizer, model):
     assert rendered == prompts.chat_prefix(n) + prompts.chat_question(question)
     # The model tokenises the cached prefix and the question apart; the ids must equal the whole prompt's.
     whole = tokenizer(rendered, add_special_tokens=False).input_ids
-    assert model.prefix_ids.tolist() + model.question_ids(question) == whole
+    assert model.layout.prefix_ids.tolist() + model.layout.question_ids(question) == whole
 
 
 def test_train_tokenizer_is_deterministic():

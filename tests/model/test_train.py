@@ -25,11 +25,13 @@ from drivepi.model.preprocess import preprocess
 from drivepi.model.tokenizer import load_tokenizer
 from drivepi.model.train import (
     STAGE_TASKS,
-    TEXT_ONLY_LLM,
+    PrefixCache,
     TrainConfig,
     Trainer,
     WorldStream,
+    action_weights,
     grounding_loss,
+    text_stage_step,
     trainable_parameters,
     training_step,
 )
@@ -79,55 +81,92 @@ def test_repeated_steps_on_one_batch_lower_every_loss(small_checkpoint, samples)
     assert history[-1]["flow"] < history[0]["flow"]
 
 
-@pytest.mark.parametrize("stage", ["encoder", "align", "finetune", "text"])
+def has_grad(module: torch.nn.Module) -> bool:
+    return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+
+
+@pytest.mark.parametrize("stage", ["encoder", "align", "finetune"])
 def test_stages_train_what_the_paper_says(small_checkpoint, samples, stage):
     model = load_model(small_checkpoint).train()
     trainable_parameters(model, stage)
-    total_loss(training_step(model, samples[:1], STAGE_TASKS[stage], 2, np.random.default_rng(0),
-                             dense_through_llm=stage not in TEXT_ONLY_LLM)).backward()
-
-    def has_grad(module: torch.nn.Module) -> bool:
-        return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
-
+    total_loss(training_step(model, samples[:1], STAGE_TASKS[stage], 2, np.random.default_rng(0))).backward()
     assert has_grad(model.projector)
     assert has_grad(model.encoder) == (stage == "encoder")
     assert has_grad(model.llm.layers) == (stage != "align")
     assert has_grad(model.heads) == (stage != "align")
-    assert has_grad(model.lm_head) == (stage in ("finetune", "text"))  # tied to the embeddings
+    assert has_grad(model.lm_head) == (stage == "finetune")  # tied to the embeddings
 
 
-def test_the_text_stage_keeps_the_dense_losses_out_of_the_llm(small_checkpoint, samples):
+@pytest.fixture(scope="module")
+def prefix_cache(tmp_path_factory, small_checkpoint) -> PrefixCache:
+    cache = PrefixCache(tmp_path_factory.mktemp("prefixes"))
+    cache.build(load_model(small_checkpoint), seed=1, count=2, workers=0)
+    return cache
+
+
+def test_the_prefix_cache_holds_what_encode_gives(prefix_cache, small_checkpoint):
+    model = load_model(small_checkpoint)
+    assert len(prefix_cache) == 2
+    state, qa = prefix_cache.load(1, torch.device("cpu"))
+    sample = list(zip(range(2), WorldStream(model.config, seed=1, start=0, qa=QAConfig(num_status=32, num_class=32))))[1][1]
+    assert qa == sample.qa and sum(r["task"] == "status" for r in qa) == 32
+    fresh = model.encode(sample.batch)
+    for a, b in zip([*state.keys, *state.values, state.vision_hidden, state.bev], [*fresh.keys, *fresh.values,
+                                                                                  fresh.vision_hidden, fresh.bev]):
+        assert torch.equal(a, b)
+    prefix_cache.build(model, seed=1, count=2, workers=0)  # already built: nothing is redone
+    assert len(prefix_cache) == 2
+
+
+def test_the_text_stage_trains_the_text_side_alone_and_leaves_every_dense_output(prefix_cache, small_checkpoint):
     model = load_model(small_checkpoint).train()
-    trainable_parameters(model, "text")
-    terms = training_step(model, samples[:1], STAGE_TASKS["text"], 2, np.random.default_rng(0), dense_through_llm=False)
-    (terms["occ"] + terms["flow"] + terms["action"]).backward(retain_graph=True)
-    layers = list(model.llm.layers.parameters())
-    assert all(p.grad is None or not p.grad.any() for p in layers)  # the dense terms stop at the LLM
-    assert any(p.grad is not None and p.grad.any() for p in model.heads.parameters())  # the heads still learn
-    model.zero_grad()
-    terms["lm"].backward()
-    assert any(p.grad is not None and p.grad.any() for p in layers)
+    chosen = {id(p) for p in trainable_parameters(model, "text")}
+    state, qa = prefix_cache.load(0, torch.device("cpu"))
+    before = model.run_heads(state, seed=0)
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if id(p) in chosen], lr=1e-2)
+    for step in range(3):
+        terms = text_stage_step(model, state, [qa], {"status": 2, "class": 2, "action": 1, "trajectory": 1},
+                                np.ones(4), np.random.default_rng(step))
+        optimizer.zero_grad()
+        total_loss(terms).backward()
+        optimizer.step()
+    assert set(terms) == {"lm"} and torch.isfinite(terms["lm"])
+    for part in (model.text_adapter, model.head_readout, model.answer_slot):
+        assert has_grad(part)
+    for part in (model.llm, model.lm_head, model.heads, model.bev_decoder, model.projector, model.encoder):
+        assert not has_grad(part)
+    after = model.run_heads(state, seed=0)
+    assert torch.equal(before.occupancy, after.occupancy) and torch.equal(before.trajectory, after.trajectory)
+    assert model.text_adapter.deltas["0_self_attn_q_proj"].up.weight.abs().sum() > 0  # the adapter has moved
+
+
+def test_action_weights_balance_the_rare_actions():
+    weights = action_weights(np.array([70.0, 10.0, 15.0, 5.0]))
+    assert weights[0] < 1.0 < weights[2] < weights[1] < weights[3] <= 8.0
+    assert action_weights(np.array([10.0, 0.0, 10.0, 10.0]))[1] == 1.0  # an action never seen gets the plain weight
 
 
 def test_a_run_resumes_where_it_stopped_and_reproduces(tmp_path, small_checkpoint):
     def config(out: Path, steps: dict[str, int]) -> TrainConfig:
         return TrainConfig(out_dir=str(out), init=str(small_checkpoint), steps=steps, batch_size=1,
-                           questions_per_scene=2, checkpoint_every=1, loader_workers=0, warmup_steps=1)
+                           questions_per_scene=2, checkpoint_every=1, loader_workers=0, warmup_steps=1,
+                           text_scenes=2, text_batch_size=2, text_mix={"status": 1, "action": 1})
 
+    all_stages = {"encoder": 1, "align": 1, "finetune": 1, "text": 1}
     Trainer(config(tmp_path / "a", {"encoder": 1, "align": 1})).train()
     with (tmp_path / "a" / "losses.jsonl").open("a") as log:  # a step logged, then killed before its checkpoint
         log.write(json.dumps({"step": 3, "stage": "finetune", "loss": 99.0}) + "\n")
-    resumed = Trainer(config(tmp_path / "a", {"encoder": 1, "align": 1, "finetune": 1}))
+    resumed = Trainer(config(tmp_path / "a", all_stages))
     assert resumed.state["step"] == 2
     resumed.train()
-    straight = Trainer(config(tmp_path / "b", {"encoder": 1, "align": 1, "finetune": 1}))
+    straight = Trainer(config(tmp_path / "b", all_stages))
     straight.train()
 
     def records(run: str) -> list[dict]:
         return [json.loads(line) for line in (tmp_path / run / "losses.jsonl").read_text().splitlines()]
 
     a, b = records("a"), records("b")
-    assert [r["step"] for r in a] == [1, 2, 3] and [r["stage"] for r in a] == ["encoder", "align", "finetune"]
+    assert [r["step"] for r in a] == [1, 2, 3, 4] and [r["stage"] for r in a] == ["encoder", "align", "finetune", "text"]
     for x, y in zip(a, b):  # the same seed gives the same run, interrupted or not
         assert x["loss"] == pytest.approx(y["loss"], rel=1e-6)
     checkpoint = tmp_path / "a" / "checkpoint"
@@ -162,9 +201,12 @@ def test_evaluation_reports_the_three_tables(small_checkpoint):
     assert {"RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore", "mIoU"} <= set(report["occupancy"])
     assert 0.0 <= report["occupancy"]["RayIoU"] <= 100.0
     assert {"L2@1s", "L2@2s", "L2@3s", "L2_avg", "Collision_avg"} <= set(report["planning"])
-    assert report["text"]["num/status"] == 2 and report["text"]["num/action"] == 1
+    text = report["text"]
+    assert text["num/status"] == 2 and text["num/action"] == 1
+    for task in ("status", "class", "action", "trajectory", "flow"):
+        assert f"agreement/{task}" in text
     tables = format_tables(report)
-    assert tables.count("\n|---:") == 3 and "RayIoU@2" in tables and "action acc." in tables
+    assert tables.count("\n|---:") == 4 and "RayIoU@2" in tables and "action acc." in tables and "agreement" in tables
 
 
 def test_eval_command_writes_json(tmp_path, small_checkpoint):
@@ -202,10 +244,11 @@ def test_train_command_trains_on_the_named_device(tmp_path, small_checkpoint):
 
 def test_the_grounding_probe_reads_the_written_voxels_class(small_checkpoint):
     model = load_model(small_checkpoint)
-    ids = torch.tensor([model.question_ids("Is the position <OCC>(120, 34, 5)</OCC> occupied?"),
-                        model.question_ids("Is the position <OCC>(210, 34, 5)</OCC> occupied?")])  # off the grid
-    rows, cols, voxels = model.written_positions(ids)
-    assert rows.tolist() == [0] and voxels.tolist() == [[120, 34, 5]] and ids[0, cols[0]] == model.occ_close_id
+    layout = model.layout
+    ids = torch.tensor([layout.question_ids("Is the position <OCC>(120, 34, 5)</OCC> occupied?"),
+                        layout.question_ids("Is the position <OCC>(210, 34, 5)</OCC> occupied?")])  # off the grid
+    rows, cols, voxels = layout.written_positions(ids)
+    assert rows.tolist() == [0] and voxels.tolist() == [[120, 34, 5]] and ids[0, cols[0]] == layout.occ_close_id
     hidden = torch.zeros(2, ids.shape[1], model.config.text_config.hidden_size)
     labels = torch.full((2, *model.config.occupancy_grid), 16)
     labels[0, 120, 34, 5] = 3

@@ -1,0 +1,329 @@
+"""Grounding: what a question's text reads of the scene, and the numbers the heads write into answers.
+
+A question is answered from what the model itself predicts for the thing asked about (docs/model.md,
+"Grounded answers"):
+
+- a written position ``<OCC>(i, j, k)</OCC>`` gets, at its ``</OCC>``, the place embedding of the vision
+  token it names (:class:`PositionGrounding`), F_out of its BEV cell, and an embedding of the
+  occupancy and flow heads' outputs at that voxel (:class:`HeadReadout`);
+- the answer slot (the question's last token, whose output is the answer's first token) gets the same
+  voxel readout of the question's last position, the action head's plan, the command and the ego
+  status (:class:`AnswerSlot`);
+- the text positions run through a low-rank adapter of the LLM's projections (:class:`TextAdapter`),
+  off for the prefix, so the vision hidden states (and with them every dense output) stay exactly as
+  the frozen model made them;
+- the numbers the heads produce (a voxel's velocity, the planned waypoints) are not generated: when an
+  answer reaches the place for them, :class:`AnswerWriter` writes them from the heads, so the text and
+  the msgpack/JSON outputs of the same request cannot disagree.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+from torch import nn
+from transformers import PreTrainedTokenizerBase
+
+if TYPE_CHECKING:
+    from .generation import TokenSampler
+
+from drivepi.clients.wire import COMMANDS, FREE_LABEL, NUM_WAYPOINTS
+
+from . import prompts
+from .config import DrivePIConfig
+from .preprocess import EGO_FEATURES, NO_COMMAND
+from .projector import VoxelFeatureProjection, sincos_embedding
+from .world.ego import COMMAND_LATERAL, STOP_ACTION, STOP_DISTANCE
+
+# Typical magnitudes of vx, vy (m/s), ax, ay (m/s²) and yaw rate (rad/s), so inputs are O(1).
+EGO_SCALE = (10.0, 10.0, 3.0, 3.0, 0.5)
+FLOW_SCALE = 5.0  # m/s
+STEP_SCALE = 4.0  # m per 0.5 s step
+NUM_ACTIONS = 4  # prompts.ACTIONS
+
+
+def plan_action(waypoints: torch.Tensor) -> torch.Tensor:
+    """The safe action [B] (index into ``prompts.ACTIONS``) a plan [B, 6, 2] of cumulative waypoints implies.
+
+    The rule the world labels its scenes with (world/ego.py): "Stop." under 2 m in 3 s, else the turn
+    its final sideways offset makes, else straight.
+    """
+    end = waypoints[:, -1]
+    action = torch.full(end.shape[:1], COMMANDS.index("straight"), dtype=torch.long, device=end.device)
+    action[end[:, 1] > COMMAND_LATERAL] = COMMANDS.index("left")
+    action[end[:, 1] < -COMMAND_LATERAL] = COMMANDS.index("right")
+    action[end.norm(dim=1) < STOP_DISTANCE] = STOP_ACTION
+    return action
+
+
+@dataclass
+class VoxelReadout:
+    """The occupancy and flow heads at N voxels: class probabilities [N, 17], decoded label [N], flow [N, 2].
+
+    ``label`` is what the occupancy route returns there and ``flow`` what the flow route returns (zero
+    where the label is free).
+    """
+
+    probs: torch.Tensor
+    label: torch.Tensor
+    flow: torch.Tensor
+
+    @property
+    def width(self) -> int:
+        return self.probs.shape[1] * 2 + 3
+
+    def vector(self) -> torch.Tensor:
+        """[N, 2·classes + 3]: probabilities, one-hot label, flow and speed (scaled)."""
+        one_hot = nn.functional.one_hot(self.label.long(), self.probs.shape[1]).to(self.probs)
+        flow = self.flow.to(self.probs) / FLOW_SCALE
+        return torch.cat([self.probs, one_hot, flow, flow.norm(dim=1, keepdim=True)], dim=1)
+
+
+@dataclass
+class HeadFacts:
+    """What the heads say about each of R question rows, computed when the question starts.
+
+    ``plan`` [R, 6, 2] per-step displacements of the plan for the row's seed (cumulated, exactly the
+    trajectory route's waypoints); ``voxel`` [R, 3] the question's last written position (−1: none) and
+    ``readout`` the heads there (rows without a position read the ego's own cell, masked by ``has_voxel``).
+    """
+
+    plan: torch.Tensor
+    voxel: torch.Tensor
+    has_voxel: torch.Tensor
+    readout: VoxelReadout
+    ego: torch.Tensor  # [R, 5]
+    ego_mask: torch.Tensor  # [R]
+    command: torch.Tensor  # [R]
+
+    def row(self, index: int) -> RowFacts:
+        """Plain Python values of one row, for the answer writer."""
+        steps = [(float(dx), float(dy)) for dx, dy in self.plan[index].tolist()]
+        flow = tuple(float(v) for v in self.readout.flow[index].tolist()) if bool(self.has_voxel[index]) else None
+        label = int(self.readout.label[index]) if bool(self.has_voxel[index]) else None
+        return RowFacts(steps, label, flow)
+
+
+@dataclass(frozen=True)
+class RowFacts:
+    steps: list[tuple[float, float]]
+    label: int | None
+    flow: tuple[float, float] | None
+
+
+class PositionGrounding(nn.Module):
+    """The place embedding of a written grid position ``<OCC>(i, j, k)</OCC>``, added to its ``</OCC>`` token.
+
+    It is the very sin-cos embedding the vision token of the voxel's patch carries, plus learned
+    embeddings of where the voxel sits inside that patch and of its height. So a question's position and
+    the token that sees it share a feature an attention head can match directly, instead of the model
+    having to learn to read three multi-digit numbers and turn them into a place on the grid first.
+
+    With ``use_feature_grounding`` it also adds a projection of F_out at the voxel's BEV cell — what the
+    occupancy and flow heads decode there — as region-grounded LLMs insert a region's features at its
+    token. The projection starts at zero.
+    """
+
+    def __init__(self, config: DrivePIConfig) -> None:
+        super().__init__()
+        self.voxels_per_patch = config.upsample_factor * config.patch_size  # along x and y
+        self.width = config.text_config.hidden_size
+        self.within_patch = nn.Embedding(self.voxels_per_patch**2, self.width)
+        self.height = nn.Embedding(config.occupancy_grid[2], self.width)
+        self.features = VoxelFeatureProjection(config.bev_channels, self.width) if config.use_feature_grounding else None
+        # Training only: the voxel's class read from the LLM's last hidden state at </OCC> (train.grounding_loss).
+        self.probe = nn.Linear(self.width, config.num_classes) if config.use_feature_grounding else None
+
+    def forward(self, voxels: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
+        """Grid indices [N, 3] (long), and with feature grounding F_out at each one's BEV cell [N, C] → [N, C_l]."""
+        p = self.voxels_per_patch
+        i, j, k = voxels.unbind(dim=1)
+        place = sincos_embedding(i // p, j // p, self.width).to(self.height.weight)
+        grounding = place + self.within_patch((i % p) * p + j % p) + self.height(k)
+        if self.features is None or cells is None:
+            return grounding
+        return grounding + self.features(cells.to(grounding.dtype))
+
+
+class ZeroLinear(nn.Linear):
+    """A Linear that DrivePI's weight init starts at zero, so a part added to a trained model changes nothing."""
+
+
+def _mlp(inputs: int, width: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(inputs, width), nn.SiLU(), ZeroLinear(width, width))
+
+
+class HeadReadout(nn.Module):
+    """The occupancy and flow heads' outputs at a voxel (:meth:`VoxelReadout.vector`) → one LLM embedding."""
+
+    def __init__(self, config: DrivePIConfig) -> None:
+        super().__init__()
+        self.mlp = _mlp(2 * config.num_classes + 3, config.text_config.hidden_size)
+
+    def forward(self, readout: VoxelReadout) -> torch.Tensor:
+        return self.mlp(readout.vector().to(self.mlp[0].weight.dtype))
+
+
+class AnswerSlot(nn.Module):
+    """The embedding added at a question's answer slot: voxel readout, plan, command and ego status.
+
+    The plan enters as its per-step displacements, its end point and the action it implies
+    (:func:`plan_action`, one-hot), so "What is the safe action?" reads the planner instead of guessing.
+    """
+
+    def __init__(self, config: DrivePIConfig) -> None:
+        super().__init__()
+        voxel = 2 * config.num_classes + 3 + 1
+        plan = NUM_WAYPOINTS * 2 + 3 + NUM_ACTIONS
+        ego = EGO_FEATURES + 1 + NO_COMMAND + 1
+        self.mlp = _mlp(voxel + plan + ego, config.text_config.hidden_size)
+
+    def forward(self, facts: HeadFacts) -> torch.Tensor:
+        dtype = self.mlp[0].weight.dtype
+        has = facts.has_voxel.to(dtype)[:, None]
+        voxel = torch.cat([facts.readout.vector().to(dtype) * has, has], dim=1)
+        steps = facts.plan.to(dtype)
+        end = steps.sum(dim=1)
+        implied = nn.functional.one_hot(plan_action(steps.cumsum(dim=1)), NUM_ACTIONS).to(dtype)
+        plan = torch.cat([steps.flatten(1) / STEP_SCALE, end / (NUM_WAYPOINTS * STEP_SCALE),
+                          end.norm(dim=1, keepdim=True) / (NUM_WAYPOINTS * STEP_SCALE), implied], dim=1)
+        mask = facts.ego_mask.to(dtype)[:, None]
+        status = facts.ego.to(dtype) / torch.tensor(EGO_SCALE, dtype=dtype, device=steps.device) * mask
+        command = nn.functional.one_hot(facts.command, NO_COMMAND + 1).to(dtype)
+        return self.mlp(torch.cat([voxel, plan, status, mask, command], dim=1))
+
+
+class LowRankDelta(nn.Module):
+    """``B·A·x`` for one Linear of the LLM (LoRA); B starts at zero."""
+
+    def __init__(self, inputs: int, outputs: int, rank: int) -> None:
+        super().__init__()
+        self.down = nn.Linear(inputs, rank, bias=False)
+        self.up = ZeroLinear(rank, outputs, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.up(self.down(x))
+
+
+class TextAdapter(nn.Module):
+    """A low-rank adapter on every attention and MLP projection of the LLM, active for text positions only.
+
+    Written here rather than with PEFT: PEFT renames the wrapped weights (``base_layer``), which would break
+    every checkpoint saved so far, and the adapter must be off for the prefix forward (scene tokens), on
+    for question and decode forwards — a switch (:meth:`active`) around the forward, applied by hooks.
+    """
+
+    projections = ("self_attn.q_proj", "self_attn.k_proj", "self_attn.v_proj", "self_attn.o_proj",
+                   "mlp.gate_proj", "mlp.up_proj", "mlp.down_proj")
+
+    def __init__(self, config: DrivePIConfig, llm: nn.Module) -> None:
+        super().__init__()
+        rank = config.text_adapter_rank
+        self.deltas = nn.ModuleDict()
+        self.on = False
+        for index, layer in enumerate(llm.layers):
+            for name in self.projections:
+                linear = layer.get_submodule(name)
+                key = f"{index}_{name.replace('.', '_')}"
+                self.deltas[key] = LowRankDelta(linear.in_features, linear.out_features, rank)
+                linear.register_forward_hook(self._hook(key))
+
+    def _hook(self, key: str):
+        def add_delta(module: nn.Module, args: tuple[torch.Tensor, ...], output: torch.Tensor) -> torch.Tensor:
+            return output + self.deltas[key](args[0]) if self.on else output
+        return add_delta
+
+    @contextlib.contextmanager
+    def active(self) -> Iterator[None]:
+        previous, self.on = self.on, True
+        try:
+            yield
+        finally:
+            self.on = previous
+
+
+# ---------------------------------------------------------------------------------------------- writing
+
+
+def _pairs(steps: list[tuple[float, float]]) -> str:
+    return ", ".join(f"({dx:.2f}, {dy:.2f})" for dx, dy in steps)
+
+
+def _velocity(flow: tuple[float, float]) -> str:
+    return f" {flow[0]:.2f}, vy: {flow[1]:.2f}}}"
+
+
+# Where an answer's head-written numbers start, and how they are written (prompts' formats, split at the cue).
+TRAJECTORY_CUE = f"Future {NUM_WAYPOINTS}-frame trajectory:"
+VELOCITY_CUE = "{vx:"
+
+
+def written_spans(answer: str) -> list[tuple[str, bool]]:
+    """An answer (as the data engine writes it) cut into (text, written by the heads) pieces.
+
+    Training tokenises each piece on its own, so the model sees its cue end a token exactly where
+    :class:`AnswerWriter` takes over at inference.
+    """
+    for cue, closing in ((TRAJECTORY_CUE, "]"), (VELOCITY_CUE, "}")):
+        at = answer.find(cue)
+        if at >= 0:
+            start = at + len(cue)
+            end = answer.index(closing, start) + 1
+            return [(answer[:start], False), (answer[start:end], True), *([(answer[end:], False)] if answer[end:] else [])]
+    return [(answer, False)]
+
+
+class AnswerWriter:
+    """Writes the heads' numbers into one answer: after a cue, the next tokens are the heads', not sampled.
+
+    Example::
+
+        writer = AnswerWriter(tokenizer, facts.row(0))
+        token = writer.next(sampler, logits)
+        writer.observe(text_so_far)
+    """
+
+    def __init__(self, tokenizer: PreTrainedTokenizerBase, facts: RowFacts) -> None:
+        self.tokenizer, self.facts = tokenizer, facts
+        self.pending: deque[int] = deque()
+        self.written: set[str] = set()
+
+    def next(self, sampler: TokenSampler, logits: torch.Tensor) -> int:
+        """The next token: a pending written one, else the sampler's pick from ``logits``."""
+        return self.pending.popleft() if self.pending else sampler.sample(logits)
+
+    def observe(self, text: str) -> None:
+        """Look at the answer so far; queue the heads' numbers when it has just reached a cue."""
+        if self.pending:
+            return
+        piece = None
+        if text.endswith(TRAJECTORY_CUE) and TRAJECTORY_CUE not in self.written:
+            self.written.add(TRAJECTORY_CUE)
+            piece = f" [{_pairs(self.facts.steps)}]"
+        elif text.endswith(VELOCITY_CUE) and VELOCITY_CUE not in self.written:
+            self.written.add(VELOCITY_CUE)
+            piece = _velocity(self.facts.flow if self.facts.flow is not None else (0.0, 0.0))
+        if piece is not None:
+            self.pending.extend(self.tokenizer(piece, add_special_tokens=False).input_ids)
+
+
+def head_answer_text(task: str, facts: RowFacts, action: int | None = None) -> str | None:
+    """The answer the heads alone give to a task (status, class, action, trajectory), in the data engine's format.
+
+    Used for the text-vs-head consistency term in training and the agreement figures in ``drivepi eval``.
+    """
+    if task == "status" and facts.label is not None:
+        return prompts.format_status(facts.label != FREE_LABEL)
+    if task == "class" and facts.label is not None:
+        vx, vy = facts.flow if facts.flow is not None else (0.0, 0.0)
+        return prompts.format_class(facts.label, vx, vy)
+    if task == "action" and action is not None:
+        return prompts.format_action(action)
+    if task == "trajectory":
+        return prompts.format_trajectory(facts.steps)
+    return None

@@ -1,0 +1,125 @@
+"""Grounding: the heads answer for single voxels exactly as for the map, the text adapter never touches the
+prefix, answers are cut where the heads write, and the writer puts the heads' own numbers there."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from drivepi.clients.wire import FREE_LABEL
+from drivepi.model import prompts
+from drivepi.model.checkpoint import DEFAULT_DIR, build_model
+from drivepi.model.config import DrivePIConfig
+from drivepi.model.generation import SamplingParams, SequenceText, TokenSampler
+from drivepi.model.grounding import (
+    TRAJECTORY_CUE,
+    AnswerWriter,
+    RowFacts,
+    head_answer_text,
+    plan_action,
+    written_spans,
+)
+from drivepi.model.tokenizer import load_tokenizer
+
+# The map's corners and edges (where the windows are padded), the ego's cells, and a few inside.
+VOXELS = [[0, 0, 3], [199, 199, 15], [0, 150, 2], [199, 3, 9], [100, 100, 2], [101, 99, 5], [57, 143, 7], [1, 198, 0]]
+
+
+@pytest.fixture(scope="module")
+def two_scenes(model, scenes):
+    from drivepi.model.preprocess import preprocess
+
+    return model.encode(preprocess(scenes[:2], model.config))
+
+
+def test_heads_at_a_few_voxels_equal_the_whole_map(model, two_scenes):
+    inputs = model.head_inputs(two_scenes)
+    voxels = torch.tensor(VOXELS)
+    scenes = torch.tensor([0, 1] * (len(VOXELS) // 2))
+    for name in ("occupancy", "flow"):
+        head = model.heads[name]
+        full = head(inputs)[scenes, voxels[:, 0], voxels[:, 1]]  # (N, Z, channels)
+        assert torch.allclose(head.at(inputs.features, scenes, voxels[:, :2]), full, atol=1e-4, rtol=1e-4), name
+    labels, flow = model.dense_heads(two_scenes)
+    readout = model.read_voxels(inputs, scenes, voxels)
+    index = (scenes, *voxels.T)
+    assert torch.equal(readout.label.to(torch.uint8), labels[index])  # the ego's own voxels read free, as the map says
+    assert torch.allclose(readout.flow, flow[index], atol=1e-5)
+    assert torch.allclose(readout.probs.sum(dim=1), torch.ones(len(VOXELS)))
+
+
+def test_the_text_adapter_leaves_the_prefix_and_moves_the_text(scenes):
+    from drivepi.model.preprocess import preprocess
+
+    config = DrivePIConfig.from_preset("tiny")
+    net = build_model(config, load_tokenizer(DEFAULT_DIR), seed=0).eval()
+    batch = preprocess(scenes[:1], config)
+    question = net.layout.question_ids(prompts.ACTION_QUESTION)
+    before = net.encode(batch)
+    logits_before = net.start_answer(before, question, before.cache())[0]
+    with torch.no_grad():
+        for delta in net.text_adapter.deltas.values():
+            torch.nn.init.normal_(delta.up.weight, std=0.05)
+    after = net.encode(batch)
+    assert all(torch.equal(a, b) for a, b in zip([*before.keys, before.vision_hidden], [*after.keys, after.vision_hidden]))
+    assert not net.text_adapter.on  # the switch is off again after every text forward
+    assert not torch.allclose(net.start_answer(after, question, after.cache())[0], logits_before)
+
+
+def test_answers_are_cut_where_the_heads_write(model):
+    trajectory = prompts.format_trajectory([(1.0, 0.5)] * 6)
+    assert written_spans(trajectory) == [(TRAJECTORY_CUE, False), (" [" + trajectory.split("[", 1)[1], True)]
+    car = prompts.format_class(0, 1.25, -0.5)
+    assert written_spans(car) == [("{label: car}, {vx:", False), (" 1.25, vy: -0.50}", True)]
+    assert written_spans("Yes.") == [("Yes.", False)]
+    ids = model.layout.answer_ids(trajectory)
+    assert ids[-1] == model.layout.end_id and model.tokenizer.decode(ids[:-1]) == trajectory
+
+
+def feed(model, writer: AnswerWriter, text: SequenceText, piece: str) -> None:
+    for token in model.tokenizer(piece, add_special_tokens=False).input_ids:
+        text.add(token)
+        writer.observe(text.text)
+
+
+def drain(writer: AnswerWriter, text: SequenceText) -> None:
+    sampler = TokenSampler(SamplingParams())
+    while writer.pending:
+        text.add(writer.next(sampler, torch.zeros(1)))
+        writer.observe(text.text)
+
+
+def test_the_writer_puts_the_plan_and_the_velocity_after_their_cues(model):
+    steps = [(4.123, 0.011), (4.2, -0.004), (4.25, 0.1), (4.3, 0.2), (4.31, 0.35), (4.4, 0.5)]
+    facts = RowFacts(steps, label=0, flow=(1.234, -0.5))
+    text = SequenceText(model.tokenizer, SamplingParams(max_new_tokens=200), model.layout.stop_ids)
+    writer = AnswerWriter(model.tokenizer, facts)
+    feed(model, writer, text, "Future 6-frame")
+    assert not writer.pending  # not at the cue yet
+    feed(model, writer, text, " trajectory:")
+    drain(writer, text)
+    assert text.text == prompts.format_trajectory(steps)
+    assert prompts.parse_trajectory(text.text) == [(round(x, 2), round(y, 2)) for x, y in steps]
+    feed(model, writer, text, " Future 6-frame trajectory:")
+    assert not writer.pending  # each cue is written once
+
+    text = SequenceText(model.tokenizer, SamplingParams(max_new_tokens=200), model.layout.stop_ids)
+    writer = AnswerWriter(model.tokenizer, facts)
+    feed(model, writer, text, "{label: car}, {vx:")
+    drain(writer, text)
+    assert prompts.parse_class(text.text) == prompts.ClassAnswer(0, 1.23, -0.5)
+    assert text.text == head_answer_text("class", facts)
+
+
+def test_the_heads_answers_and_the_plans_action():
+    facts = RowFacts([(1.0, 0.0)] * 6, label=FREE_LABEL, flow=(0.0, 0.0))
+    assert head_answer_text("status", facts) == "No." and head_answer_text("class", facts) == "free"
+    assert head_answer_text("action", facts, action=2) == "Turn right."
+    assert head_answer_text("status", RowFacts([], None, None)) is None  # no position asked: no head answer
+    plans = torch.tensor([
+        [[0.2 * t, 0.0] for t in range(1, 7)],  # 1.2 m in 3 s: stop
+        [[5.0 * t, 0.0] for t in range(1, 7)],  # straight
+        [[4.0 * t, 0.6 * t] for t in range(1, 7)],  # ends 3.6 m to the left
+        [[4.0 * t, -0.5 * t] for t in range(1, 7)],  # ends 3 m to the right
+    ])
+    assert plan_action(plans).tolist() == [3, 0, 1, 2]
