@@ -43,6 +43,12 @@ WAYPOINT_DT = 0.5
 _DTYPES = {"float32": np.float32, "float16": np.float16, "uint8": np.uint8, "uint16": np.uint16, "int32": np.int32}
 
 
+def shown(value: Any, limit: int = 64) -> str:
+    """``repr(value)`` cut to ``limit`` characters: error messages name bad input, never echo megabytes of it."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
+
+
 class WireError(ValueError):
     """A wire payload is malformed or invalid; ``field`` names where, ``reason`` says why."""
 
@@ -165,11 +171,11 @@ def decode_tensor(obj: Any, name: str, dtypes: tuple[str, ...], max_elements: in
         raise WireError(name, f"expected a tensor map with dtype/shape/data, got {type(obj).__name__}")
     dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
     if dtype not in dtypes:
-        raise WireError(f"{name}.dtype", f"must be one of {list(dtypes)}, got {dtype!r}")
+        raise WireError(f"{name}.dtype", f"must be one of {list(dtypes)}, got {shown(dtype)}")
     if not isinstance(shape, (list, tuple)) or len(shape) > 8:
         raise WireError(f"{name}.shape", "must be a list of at most 8 non-negative integers")
     if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
-        raise WireError(f"{name}.shape", f"must hold non-negative integers, got {shape!r}")
+        raise WireError(f"{name}.shape", f"must hold non-negative integers, got {shown(shape)}")
     if not isinstance(data, (bytes, bytearray)):
         raise WireError(f"{name}.data", "must be binary (msgpack bin)")
     num_elements = math.prod(shape)
@@ -276,9 +282,19 @@ def unpack(body: bytes, max_bytes: int) -> Any:
             max_array_len=1024,
             max_map_len=1 << 10,
             max_ext_len=0,
+            object_pairs_hook=_string_keyed,
         )
     except Exception as exc:  # msgpack raises several unrelated types (ExtraData, StackError, ValueError...)
-        raise WireError("body", f"is not valid msgpack ({type(exc).__name__}: {exc})") from exc
+        raise WireError("body", f"is not valid msgpack ({type(exc).__name__}: {str(exc)[:200]})") from exc
+
+
+def _string_keyed(pairs: list[tuple[Any, Any]]) -> dict[str, Any]:
+    """A map whose keys are all strings: strict_map_key still admits bytes keys, which no format uses and
+    which sort and print unlike strings (a mixed map made field checks raise TypeError)."""
+    for key, _ in pairs:
+        if not isinstance(key, str):
+            raise ValueError(f"map keys must be strings, got a {type(key).__name__} key")
+    return dict(pairs)
 
 
 def decode_scene(body: bytes, limits: SceneLimits = SceneLimits()) -> Scene:
@@ -287,7 +303,7 @@ def decode_scene(body: bytes, limits: SceneLimits = SceneLimits()) -> Scene:
     if not isinstance(obj, dict):
         raise WireError("body", "must be a msgpack map")
     if obj.get("format") != SCENE_FORMAT:
-        raise WireError("format", f"must be {SCENE_FORMAT!r}, got {obj.get('format')!r}")
+        raise WireError("format", f"must be {SCENE_FORMAT!r}, got {shown(obj.get('format'))}")
     unknown = set(obj) - {"format", "timestamp", "lidar", "cameras", "ego"}
     if unknown:
         raise WireError(sorted(unknown)[0], "is not a field of a scene")
@@ -306,7 +322,12 @@ def decode_scene(body: bytes, limits: SceneLimits = SceneLimits()) -> Scene:
     if len(cameras_obj) > limits.max_cameras:
         raise WireError("cameras", f"{len(cameras_obj)} cameras exceed the limit of {limits.max_cameras}")
     cameras = [_decode_camera(cam, f"cameras[{i}]", limits) for i, cam in enumerate(cameras_obj)]
-    if points is None and not cameras:
+    seen: dict[str, int] = {}
+    for i, cam in enumerate(cameras):
+        if cam.name in seen:  # GET /v1/scenes/{id}/cameras/{name} could only ever serve the first
+            raise WireError(f"cameras[{i}].name", f"repeats the name of cameras[{seen[cam.name]}]")
+        seen[cam.name] = i
+    if (points is None or not len(points)) and not cameras:
         raise WireError("lidar", "a scene needs LiDAR points or at least one camera")
 
     ego = _decode_ego(obj["ego"]) if obj.get("ego") is not None else None
@@ -340,6 +361,11 @@ def _decode_camera(cam: Any, name: str, limits: SceneLimits) -> Camera:
     cam_name = cam.get("name")
     if not isinstance(cam_name, str) or not cam_name or len(cam_name) > 64:
         raise WireError(f"{name}.name", "must be a non-empty string of at most 64 characters")
+    # The name is a URL path segment (GET /v1/scenes/{id}/cameras/{name}): refuse what no URL can carry.
+    if any(c in "/\\" or not c.isprintable() for c in cam_name) or cam_name.strip(".") == "" \
+            or cam_name != cam_name.strip():
+        raise WireError(f"{name}.name", f"{shown(cam_name)} cannot be a URL path segment: no '/', '\\', control "
+                        "characters, surrounding spaces or dots only")
     image = cam.get("image")
     if not isinstance(image, (bytes, bytearray)):
         raise WireError(f"{name}.image", "must be binary JPEG or PNG bytes")
@@ -377,7 +403,7 @@ def _decode_ego(ego: Any) -> Ego:
         raise WireError("ego", "velocity (≤100 m/s), acceleration (≤50 m/s²) or yaw_rate (≤10 rad/s) out of range")
     command = ego.get("command")
     if command is not None and command not in COMMANDS:
-        raise WireError("ego.command", f"must be one of {list(COMMANDS)}, got {command!r}")
+        raise WireError("ego.command", f"must be one of {list(COMMANDS)}, got {shown(command)}")
     return Ego(
         velocity=(float(velocity[0]), float(velocity[1])),
         acceleration=(float(acceleration[0]), float(acceleration[1])),
@@ -418,7 +444,7 @@ def encode_occupancy(occupancy: Occupancy, encoding: str = "dense", include_flow
         if flow is not None:
             body["flow"] = encode_tensor(np.asarray(flow, dtype=np.float16)[tuple(indices.T)])
     else:
-        raise WireError("encoding", f"must be 'dense' or 'sparse', got {encoding!r}")
+        raise WireError("encoding", f"must be 'dense' or 'sparse', got {shown(encoding)}")
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -466,7 +492,7 @@ def decode_occupancy(body: bytes) -> Occupancy:
             flow = np.zeros((*GRID_SHAPE, 2), dtype=np.float32)
             flow[tuple(indices.T)] = sparse_flow
     else:
-        raise WireError("encoding", f"must be 'dense' or 'sparse', got {encoding!r}")
+        raise WireError("encoding", f"must be 'dense' or 'sparse', got {shown(encoding)}")
     if labels.max(initial=0) > FREE_LABEL:
         raise WireError("labels", f"must lie in 0…{FREE_LABEL}")
     return Occupancy(labels=labels, flow=flow, scene_id=scene)

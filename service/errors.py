@@ -41,12 +41,29 @@ class ApiError(Exception):
     """An error with its HTTP status, machine-readable type and a message saying how to fix it."""
 
     def __init__(self, status: int, type_: str, message: str, headers: dict[str, str] | None = None) -> None:
+        message = bounded(message)
         super().__init__(message)
         self.status, self.type, self.message, self.headers = status, type_, message, headers or {}
 
 
+# Messages name the field and the reason; the input they quote is cut (a client's megabyte-long key or
+# value is not sent back to it, nor written to logs).
+MAX_MESSAGE_CHARS = 1000
+MAX_FIELD_CHARS = 64
+
+
+def bounded(message: str, limit: int = MAX_MESSAGE_CHARS) -> str:
+    return message if len(message) <= limit else f"{message[:limit]}… ({len(message)} characters)"
+
+
+def field_path(loc: tuple | list) -> str:
+    """A validation error's location as a dotted field name (``stop.0``), each part cut to a sane length."""
+    parts = [str(part) for part in loc if part not in ("body", "query", "path")]
+    return ".".join(bounded(part, MAX_FIELD_CHARS) for part in parts)
+
+
 def error_body(type_: str, message: str) -> dict:
-    return {"error": {"type": type_, "message": message}}
+    return {"error": {"type": type_, "message": bounded(message)}}
 
 
 def from_exception(exc: BaseException) -> ApiError:
@@ -95,7 +112,7 @@ def install_error_handlers(app: FastAPI) -> None:
                 reason = (error.get("ctx") or {}).get("error", "invalid JSON")
                 problems.append(f"body: invalid JSON at character offset {error['loc'][-1]}: {reason}")
                 continue
-            where = ".".join(str(part) for part in error["loc"] if part not in ("body", "query", "path"))
+            where = field_path(error["loc"])
             problems.append(f"{where or 'body'}: {error['msg']}")
         status, type_ = 422, "invalid_parameter"
         if any(e["type"] in ("json_invalid", "model_attributes_type") for e in exc.errors()):
