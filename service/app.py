@@ -15,15 +15,15 @@ import time
 import uuid
 from contextlib import asynccontextmanager
 
-from fastapi import APIRouter, Depends, FastAPI
+from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from .deps import RuntimeDep, require_api_key
-from .errors import ApiError, error_body, install_error_handlers
+from .auth import ApiKeyMiddleware
+from .deps import RuntimeDep
+from .errors import ApiError, install_error_handlers
 from .openapi import ERROR_RESPONSES
 from .routes import answer, infer, openai, pictures, scenes, system, world
 from .routes.viewer import install_viewer
@@ -68,28 +68,26 @@ class RequestContextMiddleware:
 
         self.runtime.inflight += 1
         try:
-            limit = self.runtime.settings.max_body_bytes
             declared = headers.get(b"content-length", b"")
-            if declared.isdigit() and int(declared) > limit:
-                too_large = error_body("body_too_large", f"body of {int(declared)} bytes exceeds the limit of {limit}")
-                await JSONResponse(too_large, status_code=413)(scope, receive, send_with_headers)
-            else:
-                await self.app(scope, self._bounded_body(receive), send_with_headers)
+            await self.app(scope, self._bounded_body(receive, int(declared) if declared.isdigit() else 0),
+                           send_with_headers)
         finally:
             self.runtime.inflight -= 1
             elapsed = time.perf_counter() - started
-            route = scope.get("route")
-            endpoint = f"{scope['method']} {getattr(route, 'path', 'unmatched')}"
-            self.runtime.metrics.requests.labels(endpoint, str(status)).inc()
-            self.runtime.metrics.request_duration.labels(endpoint).observe(elapsed)
+            # The route's template, never the path: a client's made-up paths and methods are not label values.
+            self.runtime.metrics.on_request(scope["method"], getattr(scope.get("route"), "path", None), status, elapsed)
             access_log.info(json.dumps({
                 "request_id": request_id, "method": scope["method"], "path": scope["path"], "status": status,
                 "duration_ms": round(elapsed * 1000, 2), "client": (scope.get("client") or ["-"])[0],
             }))
 
-    def _bounded_body(self, receive: Receive) -> Receive:
+    def _bounded_body(self, receive: Receive, declared: int) -> Receive:
         """``receive`` that counts the body (JSON routes too, not only msgpack ones) and gives it until the
-        request deadline to arrive, so a client sending a byte at a time cannot hold a handler forever."""
+        request deadline to arrive, so a client sending a byte at a time cannot hold a handler forever.
+
+        A declared Content-Length past the limit is a 413 at the first read, before any byte is taken in;
+        only then, so that a request without the API key gets its 401 first (the key is checked inside).
+        """
         settings = self.runtime.settings
         deadline = time.monotonic() + settings.request_timeout_s
         size, complete = 0, False
@@ -98,6 +96,8 @@ class RequestContextMiddleware:
             nonlocal size, complete
             if complete:  # the body is in: what is left is waiting for a disconnect, which has no deadline
                 return await receive()
+            if declared > settings.max_body_bytes:
+                raise StarletteHTTPException(413, f"body of {declared} bytes exceeds the limit of {settings.max_body_bytes}")
             try:
                 message = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
             except TimeoutError:
@@ -151,7 +151,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     app.state.runtime = runtime
     install_error_handlers(app)
 
-    v1 = APIRouter(dependencies=[Depends(require_api_key)])
+    v1 = APIRouter()  # the API key is checked before routing, in ApiKeyMiddleware
     v1.include_router(scenes.router)
     v1.include_router(answer.router)
     v1.include_router(infer.router)
@@ -170,6 +170,9 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     app.include_router(v1)
     app.include_router(system.router)
     install_viewer(app)
+    # Innermost of the three: CORS answers a browser's preflight (which carries no key) before it, and the
+    # request context (ids, metrics, the access log) sees the 401s too.
+    app.add_middleware(ApiKeyMiddleware, key=settings.api_key)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
                            allow_headers=["*"])

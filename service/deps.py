@@ -1,16 +1,23 @@
-"""Dependencies shared by the routers: the runtime, the engine, auth, and body reading."""
+"""Dependencies shared by the routers: the runtime, the engine, the deadline, and msgpack bodies.
+
+The API key is checked before any of these, in :class:`~drivepi.service.auth.ApiKeyMiddleware`.
+"""
 
 from __future__ import annotations
 
-import hmac
 import time
 from typing import Annotated
 
 from fastapi import Depends, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+
+from drivepi.clients.wire import WireError, unpack
 
 from .engine import Engine
 from .errors import ApiError
 from .runtime import DRAINING, READY, Runtime
+from .schemas import InferRequest
 
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 
@@ -37,18 +44,6 @@ def get_engine(runtime: RuntimeDep) -> Engine:
 EngineDep = Annotated[Engine, Depends(get_engine)]
 
 
-def require_api_key(request: Request, runtime: RuntimeDep) -> None:
-    key = runtime.settings.api_key
-    if key is None:
-        return
-    header = request.headers.get("authorization", "")
-    scheme, _, token = header.partition(" ")
-    # Constant-time comparison, so response timing does not leak how much of a guess was right.
-    if scheme.lower() != "bearer" or not hmac.compare_digest(token.encode(), key.get_secret_value().encode()):
-        raise ApiError(401, "unauthorized", "missing or wrong API key: send 'Authorization: Bearer <key>'",
-                       {"WWW-Authenticate": "Bearer"})
-
-
 def deadline(runtime: RuntimeDep) -> float:
     """The monotonic time by which this request must be answered."""
     return time.monotonic() + runtime.settings.request_timeout_s
@@ -57,8 +52,9 @@ def deadline(runtime: RuntimeDep) -> float:
 DeadlineDep = Annotated[float, Depends(deadline)]
 
 
-async def read_msgpack_body(request: Request, max_bytes: int) -> bytes:
+async def msgpack_body(request: Request, runtime: RuntimeDep) -> bytes:
     """The raw body of a msgpack request, refusing wrong types (415) and oversized bodies (413) early."""
+    max_bytes = runtime.settings.max_body_bytes
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if content_type not in MSGPACK_TYPES:
         raise ApiError(415, "unsupported_media_type", f"send the body as application/msgpack, not {content_type or 'nothing'!r}")
@@ -74,3 +70,21 @@ async def read_msgpack_body(request: Request, max_bytes: int) -> bytes:
     if not size:
         raise ApiError(400, "malformed_body", "body: is empty; send a msgpack scene")
     return b"".join(chunks)
+
+
+MsgpackBody = Annotated[bytes, Depends(msgpack_body)]
+
+
+def infer_body(raw: MsgpackBody) -> InferRequest:
+    """A one-shot infer body: a msgpack map validated by the same request model rules as the JSON routes."""
+    body = unpack(raw, max_bytes=len(raw))
+    if not isinstance(body, dict):
+        raise WireError("body", "must be a msgpack map with a 'scene' field")
+    try:
+        return InferRequest.model_validate(body)
+    except ValidationError as exc:  # reported exactly as a JSON body's field errors are
+        errors = exc.errors(include_url=False, include_input=False, include_context=False)
+        raise RequestValidationError([{**error, "loc": ("body", *error["loc"])} for error in errors]) from None
+
+
+InferBody = Annotated[InferRequest, Depends(infer_body)]

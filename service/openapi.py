@@ -18,8 +18,9 @@ INFER_BODY = {
     "requestBody": {
         "required": True,
         "content": {"application/msgpack": _BINARY},
-        "description": "msgpack map: scene (bin, a drivepi.scene/1 body), question?, max_new_tokens?, "
-                       "temperature?, top_p?, seed?, encoding?, flow?, samples?",
+        "description": "msgpack map: scene (bin, a drivepi.scene/1 body), question?, encoding?, flow?, samples?, "
+                       "and the sampling fields of an answer with the same limits (max_new_tokens?, temperature?, "
+                       "top_p?, seed?, stop?, ignore_eos?)",
     }
 }
 

@@ -17,7 +17,6 @@ Example::
 from __future__ import annotations
 
 import asyncio
-import json
 import time
 import uuid
 from collections.abc import AsyncIterator
@@ -29,10 +28,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from drivepi.model.generation import FINISH_LENGTH, GenerationResult
 
+from ..answers import AnswerStream, collect_answer, sse, start_answer, usage
 from ..deps import DeadlineDep, EngineDep, RuntimeDep
-from ..engine import TokenStream
-from ..errors import ApiError, from_exception
-from .answer import AnswerRequest, collect_answer, start_answer, usage
+from ..errors import ApiError, field_path, from_exception
+from ..schemas import AnswerRequest
 from .system import model_card
 
 router = APIRouter(prefix="/v1", tags=["openai"])
@@ -81,9 +80,11 @@ class StreamOptions(BaseModel):
 
 
 class ChatCompletionRequest(BaseModel):
-    """OpenAI's chat completion body, the parts DrivePI can honour (anything else is a 422, not ignored)."""
+    """OpenAI's chat completion body, the parts DrivePI can honour (anything else is a 422, not ignored).
 
-    model_config = ConfigDict(extra="forbid")
+    Strict, as the native request is: a field of the wrong JSON type is a 422, never coerced."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     model: str | None = Field(None, description="any name: one model is served (GET /v1/models gives its id)")
     messages: list[ChatMessage] = Field(min_length=1)
@@ -159,7 +160,7 @@ def answer_request(body: ChatCompletionRequest) -> AnswerRequest:
         # Named as the caller sent them, not as the native request calls them.
         names = {"question": "messages",
                  "max_new_tokens": "max_tokens" if body.max_completion_tokens is None else "max_completion_tokens"}
-        problems = [f"{names.get(str(e['loc'][0]), e['loc'][0])}: {e['msg']}" for e in exc.errors()]
+        problems = [f"{names.get(field_path(e['loc'][:1]), field_path(e['loc']))}: {e['msg']}" for e in exc.errors()]
         raise ApiError(422, "invalid_parameter", "; ".join(problems)) from None
 
 
@@ -188,7 +189,7 @@ async def chat_completions(body: ChatCompletionRequest, request: Request, runtim
     model = served_model(runtime, body.model)
     sid = scene_of(body)
     native = answer_request(body)
-    stream = await start_answer(engine, runtime, sid, native, deadline)
+    stream = await start_answer(engine, runtime, sid, native.question, native, deadline)
     completion = {"id": f"chatcmpl-{uuid.uuid4().hex}", "created": int(time.time()), "model": model}
     if body.stream:
         include_usage = body.stream_options is not None and body.stream_options.include_usage
@@ -203,7 +204,7 @@ async def chat_completions(body: ChatCompletionRequest, request: Request, runtim
     }
 
 
-async def chunk_events(stream: TokenStream, deadline: float, completion: dict, include_usage: bool,
+async def chunk_events(stream: AnswerStream, deadline: float, completion: dict, include_usage: bool,
                        stop: list[str]) -> AsyncIterator[bytes]:
     """OpenAI's stream: the role, the text as it comes, the finish reason, usage if asked for, ``[DONE]``.
 
@@ -213,7 +214,7 @@ async def chunk_events(stream: TokenStream, deadline: float, completion: dict, i
     """
 
     def chunk(delta: dict, finish: str | None = None) -> bytes:
-        return _sse({**completion, "object": "chat.completion.chunk",
+        return sse({**completion, "object": "chat.completion.chunk",
                      "choices": [{"index": 0, "delta": delta, "logprobs": None, "finish_reason": finish}]})
 
     hold = max((len(s) for s in stop), default=1) - 1
@@ -234,14 +235,11 @@ async def chunk_events(stream: TokenStream, deadline: float, completion: dict, i
             yield chunk({"content": result.text[sent:]})
         yield chunk({}, finish_reason(result))
         if include_usage:
-            yield _sse({**completion, "object": "chat.completion.chunk", "choices": [], "usage": usage(result)})
+            yield sse({**completion, "object": "chat.completion.chunk", "choices": [], "usage": usage(result)})
         yield format_sse_event(data_str="[DONE]")
     except Exception as exc:  # the status line is gone; the error travels in the stream, in the error shape
         error = from_exception(exc)
-        yield _sse({"error": {"type": error.type, "message": error.message}})
+        yield sse({"error": {"type": error.type, "message": error.message}})
     finally:
         stream.cancel()
 
-
-def _sse(data: dict) -> bytes:
-    return format_sse_event(data_str=json.dumps(data, ensure_ascii=False))

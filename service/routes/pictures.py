@@ -9,6 +9,7 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, Query, Request, Response
 
+from drivepi.clients.wire import shown
 from drivepi.model.world.render import DEFAULT_Z_MIN, Z_MAX, Z_MIN, bev_picture, encode_png, height_levels
 
 from ..deps import DeadlineDep, EngineDep
@@ -55,5 +56,5 @@ async def get_camera(sid: str, name: str, engine: EngineDep) -> Response:
     image = entry.image(name)
     if image is None:
         names = [camera for camera, _ in entry.images]
-        raise ApiError(404, "camera_not_found", f"name: scene {sid} has no camera {name!r}; it has {names}")
+        raise ApiError(404, "camera_not_found", f"name: scene {sid} has no camera {shown(name)}; it has {names}")
     return Response(image, media_type=image_type(image))

@@ -14,13 +14,13 @@ from drivepi.model.world import generate_scene
 
 from ..deps import EngineDep, RuntimeDep
 from ..errors import ApiError
-from .scenes import scene_status, store_scene
+from ..scene_store import scene_status, store_scene
 
 router = APIRouter(prefix="/v1/world", tags=["world"])
 
 
 class WorldSceneRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     seed: int = Field(ge=0, lt=2**63, description="the same seed always gives the same scene (and so the same id)")
 
@@ -39,6 +39,7 @@ async def generate_world_scene(body: WorldSceneRequest, runtime: RuntimeDep, eng
     """Generate a synthetic frame (six cameras, multi-sweep LiDAR, ego status) from a seed and store it."""
     # One at a time: a scene costs ~0.5 s of a CPU core, and more at once would starve the engine.
     if not runtime.world_slot.acquire(blocking=False):
+        runtime.metrics.on_rejection("world_busy")
         raise ApiError(429, "overloaded", "another world scene is being generated; retry in a second",
                        {"Retry-After": "1"})
     scene_body = await asyncio.to_thread(generated_body, body.seed, runtime.world_slot)

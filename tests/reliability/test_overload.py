@@ -23,7 +23,7 @@ from reliability_support import QUESTION, asgi_client, run
 from support import MSGPACK, ServerProcess, lidar_scene, metric, metrics, upload, wait_for
 
 from drivepi.clients.wire import encode_scene, scene_id
-from drivepi.service.routes import scenes
+from drivepi.service import scene_store
 
 pytestmark = pytest.mark.reliability
 
@@ -183,13 +183,13 @@ def test_uploads_beyond_the_decode_bound_get_429_and_the_rest_complete(app_runti
     app, runtime = app_runtime
     runtime.settings.max_concurrent_uploads = 2
     release = threading.Event()
-    decode = scenes.decode_scene
+    decode = scene_store.decode_scene
 
     def slow_decode(body, limits):
         release.wait(30)
         return decode(body, limits)
 
-    monkeypatch.setattr(scenes, "decode_scene", slow_decode)
+    monkeypatch.setattr(scene_store, "decode_scene", slow_decode)
     bodies = [encode_scene(lidar_scene(900 + i)) for i in range(3)]
 
     async def main():

@@ -26,10 +26,10 @@ from drivepi.service.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[2]
 KEY = "correct horse battery staple"
-# Open on purpose: probes and scrapes (an orchestrator has no key), the API description, the viewer page
-# and its static files (the page asks for a key; everything it shows comes from /v1).
-OPEN_PATHS = {"/livez", "/readyz", "/metrics", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc", "/",
-              "/static"}
+# Open on purpose: probes and scrapes (an orchestrator has no key), the API description and its page
+# assets, the viewer page and its static files (the page asks for a key; everything it shows comes from /v1).
+OPEN_PATHS = {"/livez", "/readyz", "/health", "/metrics", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc",
+              "/static-offline-docs", "/", "/static"}
 
 
 def _app(**settings):
@@ -77,8 +77,8 @@ def test_only_allow_listed_routes_are_open():
 
 
 def test_the_key_is_compared_in_constant_time():
-    source = (ROOT / "service" / "deps.py").read_text()
-    body = source[source.index("def require_api_key"):]
+    source = (ROOT / "service" / "auth.py").read_text()
+    body = source[source.index("def is_authorised"):]
     assert "hmac.compare_digest" in body and "== key" not in body and "token ==" not in body
 
 
