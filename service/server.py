@@ -10,6 +10,7 @@ from types import FrameType
 import uvicorn
 
 from .app import create_app
+from .connections import BACKLOG, ConnectionGuard, connection_cap
 from .runtime import FAILED, Runtime
 from .settings import Settings
 
@@ -55,8 +56,12 @@ def serve(settings: Settings) -> int:
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     runtime = Runtime(settings)
     app = create_app(settings, runtime)
+    # Connections are bounded here, not only by a proxy in front: the Docker image runs this bare.
+    guard = ConnectionGuard(settings.header_timeout_s, connection_cap(settings.max_connections))
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                            access_log=False, timeout_graceful_shutdown=int(settings.drain_timeout_s) + 5)
+                            access_log=False, timeout_graceful_shutdown=int(settings.drain_timeout_s) + 5,
+                            http=guard.protocol_factory(), timeout_keep_alive=settings.keep_alive_timeout_s,
+                            backlog=BACKLOG)
     server = DrainingServer(config, runtime)
     server.run()
     return 1 if server.model_failed else 0

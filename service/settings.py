@@ -43,6 +43,11 @@ class Settings(BaseSettings):
     max_question_chars: int = Field(4000, ge=1, description="longest question accepted")
     request_timeout_s: float = Field(60.0, gt=0, description="deadline of one request (504 after)")
     drain_timeout_s: float = Field(30.0, ge=0, description="grace period for in-flight requests on SIGTERM")
+    header_timeout_s: float = Field(10.0, gt=0, le=300, description="a request's headers must arrive within this "
+                                    "(from connect or the last response), else the connection is closed")
+    keep_alive_timeout_s: float = Field(5.0, gt=0, le=300, description="idle keep-alive connections close after this")
+    max_connections: int = Field(1000, ge=1, description="open connections at most (idle ones are closed first to make "
+                                 "room); lowered to fit the file-descriptor limit")
     stall_timeout_s: float = Field(300.0, ge=0, description="/livez fails when one engine step runs longer (0: never)")
     api_key: SecretStr | None = Field(None, description="require 'Authorization: Bearer <key>' on /v1 routes")
     cors_origins: list[str] = Field(default_factory=list, description="origins allowed by CORS (off when empty)")
