@@ -22,6 +22,7 @@ import re
 import struct
 import zlib
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 import msgpack
@@ -400,3 +401,31 @@ def test_every_route_auth_and_body_state(keyed_app):
     response = call(app, "POST", "/v1/scenes", content=encode_scene(lidar_scene(4322, num_points=300)),
                     headers={**MSGPACK, **AUTH_STATES["right"]})
     assert response.status_code == 201, response.text
+
+
+# ------------------------------------------------------------------------------------------ accepted means usable
+
+
+@FUZZ
+@given(name=st.text(min_size=1, max_size=70) | st.sampled_from([".", "..", "a/b", " CAM", "CAM\n", "%2F", "?x", "#"]))
+def test_a_camera_name_that_is_accepted_can_be_fetched(app, good, name):
+    """Whatever name a scene is accepted with, GET …/cameras/{name} serves that camera's image."""
+    app, _ = app
+    scene = msgpack.unpackb(camera_scene_body(small_jpeg(), seed=9), raw=False)
+    scene["cameras"][0]["name"] = name
+    scene["timestamp"] = float(abs(hash(name)) % 10**6)  # a fresh body (and id) per name
+    response = call(app, "POST", "/v1/scenes", content=msgpack.packb(scene, use_bin_type=True), headers=MSGPACK)
+    assert_handled(response)
+    if response.status_code < 400:
+        sid = response.json()["scene_id"]
+        fetched = call(app, "GET", f"/v1/scenes/{sid}/cameras/{quote(name, safe='')}")
+        assert fetched.status_code == 200, (name, fetched.text[:200])
+        call(app, "DELETE", f"/v1/scenes/{sid}")
+
+
+def test_a_scene_needs_points_or_a_camera(app):
+    app, _ = app
+    scene = msgpack.unpackb(encode_scene(lidar_scene(11, num_points=1)), raw=False)
+    scene["lidar"]["points"] = {"dtype": "float32", "shape": [0, 5], "data": b""}
+    response = call(app, "POST", "/v1/scenes", content=msgpack.packb(scene, use_bin_type=True), headers=MSGPACK)
+    assert response.status_code == 422 and "lidar" in response.json()["error"]["message"], response.text
