@@ -42,6 +42,7 @@ from .grounding import (
     TextAdapter,
     VoxelReadout,
     ZeroLinear,
+    describe_surroundings,
 )
 from .heads import ActionDiffusionHead, DenseTargets, FlowHead, HeadInputs, OccupancyHead, in_ego_clearance
 from .layout import PromptLayout
@@ -284,6 +285,11 @@ class DrivePI(PreTrainedModel):
         """All three dense heads of a batch, from the same cached vision hidden states."""
         labels, flow = self.dense_heads(prefix)
         return HeadOutputs(occupancy=labels, flow=flow, trajectory=self.plan(prefix, num_samples, seed))
+
+    def describe_surroundings(self, prefix: PrefixState) -> str:
+        """A caption's "Nearby: …" part from one scene's occupancy and flow (what its routes return)."""
+        labels, flow = self.dense_heads(prefix)
+        return describe_surroundings(labels[0].cpu().numpy(), flow[0].cpu().numpy())
 
     def read_voxels(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor) -> VoxelReadout:
         """The occupancy and flow heads at ``voxels`` [N, 3] of scenes ``scenes`` [N]: what their routes return there."""

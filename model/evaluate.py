@@ -38,12 +38,13 @@ from .metrics.ray import RayIoUAccumulator
 from .metrics.voxel import VoxelIoUAccumulator
 from .preprocess import preprocess
 from .world import WorldConfig, generate_scene
-from .world.dataengine import QAConfig, generate_qa
+from .world.dataengine import QAConfig, describe, generate_qa
 from .world.files import scene_seed
 from .world.groundtruth import GroundTruth
 
 EVAL_SEED = 1000
-TEXT_TASKS = ("status", "class", "action", "trajectory")
+CAPTION_TRUTH_RADIUS = 35.0  # m: a caption names agents within 30 m; the truth it is checked against reaches a bit further
+TEXT_TASKS = ("status", "class", "action", "trajectory", "caption")
 SHORT_ANSWER_TASKS = ("status", "class", "action")
 
 # The paper's nuScenes figures for its 0.5B model, for context only: not the same data.
@@ -56,7 +57,7 @@ class EvalConfig:
     seed: int = EVAL_SEED
     num_status: int = 8
     num_class: int = 8
-    max_new_tokens: int = 96
+    max_new_tokens: int = 320  # a caption is ~230 tokens
     text: bool = True  # answer the QA questions (the slow part)
 
 
@@ -95,9 +96,11 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
             qa_config = QAConfig(num_status=config.num_status, num_class=config.num_class)
             records = [r for r in generate_qa(truth, np.random.default_rng(seed), qa_config) if r["task"] in TEXT_TASKS]
             heads_say = head_answers(model, prefix, heads.trajectory[0, 0], records)
+            everyone = describe(truth, radius=CAPTION_TRUTH_RADIUS, max_objects=len(truth.boxes))
             for record, head in zip(records, heads_say):
                 answer = model.generate(prefix, record["question"], params).text
-                qa.update(record["task"], answer, record["answer"], head)
+                reference = everyone if record["task"] == "caption" else record["answer"]
+                qa.update(record["task"], answer, reference, head)
                 if record["task"] in SHORT_ANSWER_TASKS:
                     qa.update("exact", answer, record["answer"])
         if progress:
@@ -171,6 +174,9 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
                               _cell(text.get("flow_error"), 2), _cell(text.get("action_accuracy")),
                               _cell(text.get("trajectory/L2_avg"), 2), _cell(text.get("trajectory/parsed")),
                               _cell(text.get("exact_match"))]) + " |",
+            "",
+            f"Captions: {_cell(text.get('caption/parsed'))} % parse back to facts; "
+            f"{_cell(text.get('caption/facts'))} % of the facts they state are true",
             "",
             "Action accuracy by true action (straight / left / right / stop): "
             + " / ".join(_cell(text.get(f"action/{name}")) for name in prompts.ACTION_NAMES),

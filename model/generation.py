@@ -169,7 +169,7 @@ def generate(model: DrivePI, prefix: PrefixState, question: str, params: Samplin
     logits, facts = model.start_answer(prefix, question_ids, cache, plan_seed(params))
     text = SequenceText(model.tokenizer, params, model.layout.stop_ids)
     sampler = TokenSampler(params)
-    writer = AnswerWriter(model.tokenizer, facts.row(0))
+    writer = AnswerWriter(model.tokenizer, facts.row(0), describe=lambda: model.describe_surroundings(prefix))
     while True:
         token = writer.next(sampler, logits)
         piece = text.add(token)

@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import contextlib
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 from torch import nn
 from transformers import PreTrainedTokenizerBase
@@ -32,12 +33,13 @@ from transformers import PreTrainedTokenizerBase
 if TYPE_CHECKING:
     from .generation import TokenSampler
 
-from drivepi.clients.wire import COMMANDS, FREE_LABEL, NUM_WAYPOINTS
+from drivepi.clients.wire import COMMANDS, FREE_LABEL, NUM_WAYPOINTS, WAYPOINT_DT
 
 from . import prompts
 from .config import DrivePIConfig
 from .preprocess import EGO_FEATURES, NO_COMMAND
 from .projector import VoxelFeatureProjection, sincos_embedding
+from .world.dataengine import describe_occupancy, format_contents
 from .world.ego import COMMAND_LATERAL, STOP_ACTION, STOP_DISTANCE
 
 # Typical magnitudes of vx, vy (m/s), ax, ay (m/s²) and yaw rate (rad/s), so inputs are O(1).
@@ -106,14 +108,20 @@ class HeadFacts:
         steps = [(float(dx), float(dy)) for dx, dy in self.plan[index].tolist()]
         flow = tuple(float(v) for v in self.readout.flow[index].tolist()) if bool(self.has_voxel[index]) else None
         label = int(self.readout.label[index]) if bool(self.has_voxel[index]) else None
-        return RowFacts(steps, label, flow)
+        # The ego's speed as its status gives it, else as the plan's first step implies it.
+        given = bool(self.ego_mask[index])
+        speed = float(self.ego[index, :2].norm() if given else self.plan[index, 0].norm() / WAYPOINT_DT)
+        return RowFacts(steps, label, flow, speed)
 
 
 @dataclass(frozen=True)
 class RowFacts:
+    """What the heads say about one question: the plan's steps, the asked voxel's label and flow, the ego speed."""
+
     steps: list[tuple[float, float]]
     label: int | None
     flow: tuple[float, float] | None
+    ego_speed: float = 0.0
 
 
 class PositionGrounding(nn.Module):
@@ -258,9 +266,14 @@ def _velocity(flow: tuple[float, float]) -> str:
     return f" {flow[0]:.2f}, vy: {flow[1]:.2f}}}"
 
 
-# Where an answer's head-written numbers start, and how they are written (prompts' formats, split at the cue).
+# Where an answer's head-written parts start (the cue) and end (inclusive; None: the answer's end), in the
+# data engine's formats: a trajectory's waypoints, a class answer's velocity, a caption's ego speed and its
+# account of the surroundings.
 TRAJECTORY_CUE = f"Future {NUM_WAYPOINTS}-frame trajectory:"
 VELOCITY_CUE = "{vx:"
+SPEED_CUE = "The ego car is driving at"
+NEARBY_CUE = "Nearby:"
+WRITTEN = ((TRAJECTORY_CUE, "]"), (VELOCITY_CUE, "}"), (SPEED_CUE, " m/s"), (NEARBY_CUE, None))
 
 
 def written_spans(answer: str) -> list[tuple[str, bool]]:
@@ -269,13 +282,18 @@ def written_spans(answer: str) -> list[tuple[str, bool]]:
     Training tokenises each piece on its own, so the model sees its cue end a token exactly where
     :class:`AnswerWriter` takes over at inference.
     """
-    for cue, closing in ((TRAJECTORY_CUE, "]"), (VELOCITY_CUE, "}")):
-        at = answer.find(cue)
-        if at >= 0:
-            start = at + len(cue)
-            end = answer.index(closing, start) + 1
-            return [(answer[:start], False), (answer[start:end], True), *([(answer[end:], False)] if answer[end:] else [])]
-    return [(answer, False)]
+    pieces, start = [], 0
+    for cue, closing in WRITTEN:
+        at = answer.find(cue, start)
+        if at < 0:
+            continue
+        begin = at + len(cue)
+        end = len(answer) if closing is None else answer.index(closing, begin) + len(closing)
+        pieces += [(answer[start:begin], False), (answer[begin:end], True)]
+        start = end
+    if start < len(answer):
+        pieces.append((answer[start:], False))
+    return [piece for piece in pieces if piece[0]]
 
 
 class AnswerWriter:
@@ -288,8 +306,11 @@ class AnswerWriter:
         writer.observe(text_so_far)
     """
 
-    def __init__(self, tokenizer: PreTrainedTokenizerBase, facts: RowFacts) -> None:
-        self.tokenizer, self.facts = tokenizer, facts
+    def __init__(self, tokenizer: PreTrainedTokenizerBase, facts: RowFacts,
+                 describe: Callable[[], str] | None = None) -> None:
+        """``describe`` gives the caption's account of the surroundings from the dense heads (run only when
+        an answer reaches "Nearby:", since it needs the whole occupancy map)."""
+        self.tokenizer, self.facts, self.describe = tokenizer, facts, describe
         self.pending: deque[int] = deque()
         self.written: set[str] = set()
 
@@ -301,15 +322,24 @@ class AnswerWriter:
         """Look at the answer so far; queue the heads' numbers when it has just reached a cue."""
         if self.pending:
             return
-        piece = None
-        if text.endswith(TRAJECTORY_CUE) and TRAJECTORY_CUE not in self.written:
-            self.written.add(TRAJECTORY_CUE)
+        cue = next((cue for cue, _ in WRITTEN if text.endswith(cue) and cue not in self.written), None)
+        if cue is None or (cue == NEARBY_CUE and self.describe is None):
+            return
+        self.written.add(cue)
+        if cue == TRAJECTORY_CUE:
             piece = f" [{_pairs(self.facts.steps)}]"
-        elif text.endswith(VELOCITY_CUE) and VELOCITY_CUE not in self.written:
-            self.written.add(VELOCITY_CUE)
+        elif cue == VELOCITY_CUE:
             piece = _velocity(self.facts.flow if self.facts.flow is not None else (0.0, 0.0))
-        if piece is not None:
-            self.pending.extend(self.tokenizer(piece, add_special_tokens=False).input_ids)
+        elif cue == SPEED_CUE:
+            piece = f" {self.facts.ego_speed:.1f} m/s"
+        else:
+            piece = " " + self.describe().removeprefix(NEARBY_CUE).lstrip()
+        self.pending.extend(self.tokenizer(piece, add_special_tokens=False).input_ids)
+
+
+def describe_surroundings(labels: np.ndarray, flow: np.ndarray) -> str:
+    """The caption's "Nearby: … In the grid: …" part as the occupancy and flow heads' maps of one scene say it."""
+    return format_contents(*describe_occupancy(labels, flow))
 
 
 def head_answer_text(task: str, facts: RowFacts, action: int | None = None) -> str | None:

@@ -42,7 +42,7 @@ from . import prompts
 from .checkpoint import DEFAULT_DIR, build_model, load_model
 from .config import DrivePIConfig
 from .drivepi import DrivePI, DrivePIOutput, PrefixState, row_scenes
-from .grounding import plan_action
+from .grounding import NEARBY_CUE, plan_action
 from .heads import DenseTargets
 from .losses import LM_IGNORE_INDEX, total_loss
 from .preprocess import SceneBatch, preprocess
@@ -277,25 +277,34 @@ class PrefixCache:
         loader = DataLoader(stream, batch_size=None, num_workers=workers, prefetch_factor=2 if workers else None)
         for index, sample in zip(range(start, count), loader):
             prefix = model.encode(sample.batch)
+            nearby = model.describe_surroundings(prefix)  # the caption's head-written part, fixed while the heads are
             tensors = {"vision_hidden": prefix.vision_hidden, "ego": prefix.ego, "ego_mask": prefix.ego_mask,
                        "command": prefix.command, **({"bev": prefix.bev} if prefix.bev is not None else {})}
             for layer, (k, v) in enumerate(zip(prefix.keys, prefix.values)):
                 tensors[f"keys.{layer}"], tensors[f"values.{layer}"] = k, v
             partial = self.path(index).with_suffix(".partial")
             save_file({name: t.contiguous().cpu() for name, t in tensors.items()}, str(partial),
-                      metadata={"qa": json.dumps(sample.qa)})
+                      metadata={"qa": json.dumps(sample.qa), "nearby": nearby})
             partial.rename(self.path(index))
             print(f"\rprefix cache: {index + 1}/{count} scenes", end="", file=sys.stderr, flush=True)
         print(file=sys.stderr)
 
     def load(self, index: int, device: torch.device) -> tuple[PrefixState, list[dict]]:
+        """A scene's prefix state and its QA records; its caption records end as its heads describe it."""
         with safe_open(str(self.path(index)), framework="pt") as handle:
-            qa = json.loads(handle.metadata()["qa"])
+            metadata = handle.metadata()
+            qa = [heads_caption(r, metadata["nearby"]) if r["task"] == "caption" else r for r in json.loads(metadata["qa"])]
             t = {name: handle.get_tensor(name).to(device) for name in handle.keys()}
         layers = range(sum(name.startswith("keys.") for name in t))
         state = PrefixState([t[f"keys.{i}"] for i in layers], [t[f"values.{i}"] for i in layers], t["vision_hidden"],
                             t["ego"], t["ego_mask"], t["command"], t.get("bev"))
         return state, qa
+
+
+def heads_caption(record: dict, nearby: str) -> dict:
+    """A caption record whose account of the surroundings is the heads' (what the writer puts there at inference)."""
+    opening = record["answer"].split(NEARBY_CUE, 1)[0]
+    return {**record, "answer": opening + nearby}
 
 
 # QA drawn per cached scene: many positions, so epochs over the same scenes still ask new questions.

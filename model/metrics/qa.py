@@ -36,9 +36,10 @@ import numpy as np
 from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS
 
 from ..prompts import ACTION_NAMES, ClassAnswer, parse_action, parse_class, parse_status, parse_trajectory
+from ..world.dataengine import DIRECTIONS, Caption, parse_caption
 from .planning import PlanningAccumulator
 
-TASKS = ("status", "class", "action", "trajectory", "exact")
+TASKS = ("status", "class", "action", "trajectory", "caption", "exact")
 
 
 def _check_lengths(predictions: Sequence[object], references: Sequence[object]) -> None:
@@ -103,6 +104,44 @@ def action_accuracy_by_class(predictions: Sequence[str], references: Sequence[st
     truths = [int(_reference(r, parse_action, "action", i)) for i, r in enumerate(references)]
     return {f"action/{name}": _percent([parse_action(p) == t for p, t in zip(predictions, truths) if t == index])
             for index, name in enumerate(ACTION_NAMES)}
+
+
+CAPTION_SPEED_TOLERANCE = 0.5  # m/s, for the ego's and an agent's stated speed
+CAPTION_DISTANCE_TOLERANCE = 2.0  # m, for an agent's stated distance
+
+
+def _sector_gap(a: str, b: str) -> int:
+    gap = abs(DIRECTIONS.index(a) - DIRECTIONS.index(b)) % len(DIRECTIONS)
+    return min(gap, len(DIRECTIONS) - gap)
+
+
+def caption_facts(caption: Caption, truth: Caption) -> list[bool]:
+    """Each fact a parsed caption states, true or not against the scene's truth (``truth`` lists every agent).
+
+    Facts: the ego's speed (within 0.5 m/s; standing still is 0), the road layout, the safe action, each
+    agent named (an agent of that class within 2 m of the stated distance, in the stated or a
+    neighbouring direction sector, moving or not as stated), each class count, traffic cones, barriers.
+    """
+    facts = [abs(caption.ego_speed - truth.ego_speed) <= CAPTION_SPEED_TOLERANCE, caption.layout == truth.layout,
+             caption.action == truth.action]
+    for item in caption.objects:
+        facts.append(any(
+            other.name == item.name and abs(other.distance - item.distance) <= CAPTION_DISTANCE_TOLERANCE
+            and _sector_gap(other.direction, item.direction) <= 1 and (other.speed > 0) == (item.speed > 0)
+            for other in truth.objects))
+    for name in sorted(set(caption.counts) | set(truth.counts)):
+        facts.append(caption.counts.get(name, 0) == truth.counts.get(name, 0))
+    facts += [caption.cones == truth.cones, caption.barriers == truth.barriers]
+    return facts
+
+
+def caption_scores(predictions: Sequence[str], references: Sequence[Caption]) -> dict[str, float]:
+    """``caption/parsed`` (%): captions that parse back to facts; ``caption/facts`` (%): stated facts that are true."""
+    _check_lengths(predictions, references)
+    parsed = [parse_caption(p) for p in predictions]
+    facts = [fact for caption, truth in zip(parsed, references) if caption is not None
+             for fact in caption_facts(caption, truth)]
+    return {"caption/parsed": _percent([c is not None for c in parsed]), "caption/facts": _percent(facts)}
 
 
 TRAJECTORY_AGREEMENT_M = 0.05  # a text trajectory agrees with the plan when every waypoint is this close
@@ -244,6 +283,8 @@ class QAAccumulator:
             elif task == "trajectory":
                 for key, value in trajectory_l2(predictions, references).items():  # type: ignore[arg-type]
                     out[f"trajectory/{key}"] = value
+            elif task == "caption":
+                out.update(caption_scores(predictions, references))  # type: ignore[arg-type]
             else:
                 out["exact_match"] = exact_match_accuracy(predictions, references)  # type: ignore[arg-type]
             out[f"num/{task}"] = float(len(predictions))

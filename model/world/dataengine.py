@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, MOVABLE_CLASSES
+from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, MOVABLE_CLASSES, RANGE_MIN, VOXEL_SIZE
 from drivepi.model import prompts
 from drivepi.model.world.groundtruth import GroundTruth
 
@@ -160,8 +160,13 @@ def _plural(name: str, count: int) -> str:
 def format_caption(caption: Caption) -> str:
     ego = f"driving at {caption.ego_speed:.1f} m/s" if caption.ego_speed > MOVING_SPEED else "standing still"
     sentences = [f"The ego car is {ego} {LAYOUT_PHRASES[caption.layout]}.", f"It should {ACTION_PHRASES[caption.action]}."]
-    parts = []
-    for item in caption.objects:
+    return " ".join(sentences) + " " + format_contents(caption.objects, caption.counts, caption.cones, caption.barriers)
+
+
+def format_contents(objects: tuple[CaptionObject, ...], counts: dict[str, int], cones: bool, barriers: bool) -> str:
+    """The caption's account of what is around: "Nearby: …. In the grid: …." and the static hazards."""
+    sentences, parts = [], []
+    for item in objects:
         walker = item.name == "pedestrian"
         if item.speed:
             state = f"{'walking' if walker else 'moving'} at {item.speed:.1f} m/s"
@@ -169,12 +174,49 @@ def format_caption(caption: Caption) -> str:
             state = "standing" if walker else "parked"
         parts.append(f"a {_words(item.name)} {item.distance:.1f} m {item.direction}, {state}")
     sentences.append("Nearby: " + ("; ".join(parts) if parts else "nothing") + ".")
-    counted = [f"{count} {_plural(name, count)}" for name, count in caption.counts.items()]
+    counted = [f"{count} {_plural(name, count)}" for name, count in counts.items()]
     sentences.append("In the grid: " + (", ".join(counted) if counted else "no agents") + ".")
-    statics = [word for word, present in (("Traffic cones", caption.cones), ("barriers", caption.barriers)) if present]
+    statics = [word for word, present in (("Traffic cones", cones), ("barriers", barriers)) if present]
     if statics:
         sentences.append(" and ".join(statics).capitalize() + " are on the road.")
     return " ".join(sentences)
+
+
+def describe_occupancy(labels: np.ndarray, flow: np.ndarray, radius: float = 30.0, max_objects: int = 8,
+                       min_cells: int = 3) -> tuple[tuple[CaptionObject, ...], dict[str, int], bool, bool]:
+    """What a caption says about the surroundings, read from an occupancy grid and its flow instead of boxes.
+
+    Each agent is a connected group (8-neighbours in the bird's-eye view) of voxels of one movable class,
+    of at least ``min_cells`` cells; it stands at the group's centroid and moves at its mean flow. So
+    the model's captions can state what its own occupancy and flow heads predict (``grounding.py``).
+    Returns (nearest objects, counts per class, traffic cones present, barriers present).
+    """
+    from scipy import ndimage
+
+    centres = (np.arange(labels.shape[0]) + 0.5) * VOXEL_SIZE + RANGE_MIN[0], \
+        (np.arange(labels.shape[1]) + 0.5) * VOXEL_SIZE + RANGE_MIN[1]
+    found: list[tuple[float, CaptionObject]] = []
+    counts: dict[str, int] = {}
+    for label, name in enumerate(MOVABLE_CLASSES):
+        member = labels == label  # (X, Y, Z)
+        groups, count = ndimage.label(member.any(axis=2), structure=np.ones((3, 3)))
+        kept = 0
+        for group in range(1, count + 1):
+            cells = np.argwhere(groups == group)
+            if len(cells) < min_cells:
+                continue
+            kept += 1
+            x, y = centres[0][cells[:, 0]].mean(), centres[1][cells[:, 1]].mean()
+            voxels = member & (groups == group)[:, :, None]
+            speed = float(np.linalg.norm(flow[voxels].astype(np.float64).mean(axis=0)))
+            distance = float(np.hypot(x, y))
+            if distance <= radius:
+                found.append((distance, CaptionObject(name, round(distance, 1), _direction(x, y), _speed(speed))))
+        if kept:
+            counts[name] = kept
+    found.sort(key=lambda item: item[0])
+    return (tuple(item for _, item in found[:max_objects]), counts,
+            bool((labels == CLASSES.index("traffic_cone")).any()), bool((labels == CLASSES.index("barrier")).any()))
 
 
 _NAMES = {_words(name): name for name in MOVABLE_CLASSES}

@@ -346,7 +346,9 @@ class Engine:
             cache, logits, facts = self.runner.start(sequence)
             sequence.sampler = TokenSampler(sequence.params)
             sequence.text = SequenceText(self.model.tokenizer, sequence.params, self.model.layout.stop_ids)
-            sequence.writer = AnswerWriter(self.model.tokenizer, facts)
+            prefix = sequence.prefix
+            sequence.writer = AnswerWriter(self.model.tokenizer, facts,
+                                           describe=lambda: self.model.describe_surroundings(prefix))
             self.batch.add(sequence, cache)
         except Exception as exc:
             log.exception("question prefill failed")

@@ -20,6 +20,7 @@ from drivepi.model.grounding import (
     written_spans,
 )
 from drivepi.model.tokenizer import load_tokenizer
+from drivepi.model.world.dataengine import parse_caption
 
 # The map's corners and edges (where the windows are padded), the ego's cells, and a few inside.
 VOXELS = [[0, 0, 3], [199, 199, 15], [0, 150, 2], [199, 3, 9], [100, 100, 2], [101, 99, 5], [57, 143, 7], [1, 198, 0]]
@@ -123,3 +124,30 @@ def test_the_heads_answers_and_the_plans_action():
         [[4.0 * t, -0.5 * t] for t in range(1, 7)],  # ends 3 m to the right
     ])
     assert plan_action(plans).tolist() == [3, 0, 1, 2]
+
+
+def test_a_caption_is_cut_at_the_ego_speed_and_the_surroundings():
+    caption = ("The ego car is driving at 5.2 m/s at a T-junction. It should turn left. Nearby: a car 6.0 m right, "
+               "parked. In the grid: 1 car.")
+    assert written_spans(caption) == [
+        ("The ego car is driving at", False), (" 5.2 m/s", True), (" at a T-junction. It should turn left. Nearby:", False),
+        (" a car 6.0 m right, parked. In the grid: 1 car.", True)]
+
+
+def test_the_writer_states_the_ego_speed_and_the_heads_surroundings(model):
+    described = []
+
+    def describe() -> str:
+        described.append(True)
+        return "Nearby: a pedestrian 3.5 m ahead, walking at 1.2 m/s. In the grid: 1 pedestrian."
+
+    text = SequenceText(model.tokenizer, SamplingParams(max_new_tokens=300), model.layout.stop_ids)
+    writer = AnswerWriter(model.tokenizer, RowFacts([(1.0, 0.0)] * 6, None, None, ego_speed=7.04), describe)
+    feed(model, writer, text, "The ego car is driving at")
+    assert not described  # the dense heads run only once the caption reaches its surroundings
+    drain(writer, text)
+    feed(model, writer, text, " on a straight road. It should go straight. Nearby:")
+    drain(writer, text)
+    parsed = parse_caption(text.text)
+    assert described == [True] and parsed is not None
+    assert parsed.ego_speed == 7.0 and parsed.objects[0].name == "pedestrian" and parsed.counts == {"pedestrian": 1}

@@ -324,4 +324,34 @@ def test_qa_accumulator_scores_each_task() -> None:
     assert result["action_accuracy"] == 100.0 and result["exact_match"] == 100.0
     assert "class_accuracy" not in result
     with pytest.raises(ValueError, match="task"):
-        accumulator.update("caption", "", "")
+        accumulator.update("weather", "", "")
+
+
+def test_caption_facts_are_checked_against_every_agent() -> None:
+    from drivepi.model.metrics.qa import caption_facts, caption_scores
+    from drivepi.model.world.dataengine import Caption, CaptionObject, format_caption
+
+    truth = Caption(5.0, "straight", 0, (CaptionObject("car", 10.0, "ahead", 3.0), CaptionObject("pedestrian", 4.0, "left")),
+                    {"car": 1, "pedestrian": 1}, cones=True)
+    stated = Caption(5.3, "straight", 1, (CaptionObject("car", 11.5, "ahead-left", 2.0), CaptionObject("car", 4.0, "left")),
+                     {"car": 2, "pedestrian": 1}, cones=True)
+    # speed ok, layout ok, action wrong; the first car is there, the second is the pedestrian; car count wrong.
+    assert caption_facts(stated, truth) == [True, True, False, True, False, False, True, True, True]
+    scores = caption_scores([format_caption(stated), "gibberish"], [truth, truth])
+    assert scores["caption/parsed"] == 50.0 and scores["caption/facts"] == pytest.approx(100 * 6 / 9)
+
+
+def test_text_vs_head_agreement() -> None:
+    from drivepi.model.metrics.qa import agreement
+
+    assert agreement("status", ["Yes.", "No.", "?"], ["Yes.", "Yes.", "No."]) == pytest.approx(100 / 3)
+    assert agreement("class", ["{label: car}, {vx: 1.00, vy: 0.00}", "free"],
+                     ["{label: car}, {vx: 1.20, vy: 0.00}", "{label: bus}, {vx: 0.00, vy: 0.00}"]) == 50.0
+    # flow: only answers naming the heads' object count; 1.00 vs 1.20 m/s disagrees.
+    assert agreement("flow", ["{label: car}, {vx: 1.00, vy: 0.00}", "free"],
+                     ["{label: car}, {vx: 1.20, vy: 0.00}", "free"]) == 0.0
+    plan = "Future 6-frame trajectory: [(1.00, 0.00), (1.00, 0.00), (1.00, 0.00), (1.00, 0.00), (1.00, 0.00), (1.00, 0.00)]"
+    near = plan.replace("(1.00, 0.00)]", "(1.03, 0.00)]")
+    far = plan.replace("(1.00, 0.00), (1.00, 0.00)]", "(1.05, 0.00), (1.05, 0.00)]")
+    assert agreement("trajectory", [plan, near, far, "Go straight."], [plan] * 4) == 50.0
+    assert agreement("action", ["Turn left.", "Stop."], ["Turn left.", "Go straight."]) == 50.0

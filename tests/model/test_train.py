@@ -109,7 +109,13 @@ def test_the_prefix_cache_holds_what_encode_gives(prefix_cache, small_checkpoint
     assert len(prefix_cache) == 2
     state, qa = prefix_cache.load(1, torch.device("cpu"))
     sample = list(zip(range(2), WorldStream(model.config, seed=1, start=0, qa=QAConfig(num_status=32, num_class=32))))[1][1]
-    assert qa == sample.qa and sum(r["task"] == "status" for r in qa) == 32
+    assert [r for r in qa if r["task"] != "caption"] == [r for r in sample.qa if r["task"] != "caption"]
+    assert sum(r["task"] == "status" for r in qa) == 32
+    # The caption's account of the surroundings is the heads' own, as the writer gives it at inference.
+    (caption,) = [r["answer"] for r in qa if r["task"] == "caption"]
+    (truth,) = [r["answer"] for r in sample.qa if r["task"] == "caption"]
+    assert caption.split("Nearby:")[0] == truth.split("Nearby:")[0]
+    assert caption.endswith(model.describe_surroundings(model.encode(sample.batch)))
     fresh = model.encode(sample.batch)
     for a, b in zip([*state.keys, *state.values, state.vision_hidden, state.bev], [*fresh.keys, *fresh.values,
                                                                                   fresh.vision_hidden, fresh.bev]):

@@ -16,6 +16,8 @@ from drivepi.clients.wire import FREE_LABEL
 from drivepi.model import prompts
 from drivepi.model.world import WorldConfig, generate_scene, load_ground_truth, save_ground_truth
 from drivepi.model.world.dataengine import (
+    describe_occupancy,
+    format_contents,
     QAConfig,
     describe,
     format_caption,
@@ -108,6 +110,23 @@ def test_caption_names_nearby_agents_with_their_state(truths):
     assert sum(caption.counts.values()) == len(truth.boxes)
     assert ("moving at" in text or "walking at" in text) and ("parked" in text or "standing" in text)
     assert parse_caption("not a caption") is None
+
+
+def test_the_occupancy_tells_the_same_story_as_the_boxes(truths):
+    """Read off the true occupancy and flow, a caption's surroundings match the one read off the boxes."""
+    truth = truths[1]
+    boxes = describe(truth)
+    objects, counts, cones, barriers = describe_occupancy(truth.labels, truth.flow)
+    assert (cones, barriers) == (boxes.cones, boxes.barriers)
+    assert sum(counts.values()) >= 0.8 * sum(boxes.counts.values())
+    nearest = boxes.objects[0]
+    assert any(o.name == nearest.name and abs(o.distance - nearest.distance) < 1.0 and o.direction == nearest.direction
+               for o in objects)
+    assert [o.distance for o in objects] == sorted(o.distance for o in objects) and len(objects) <= 8
+    empty = np.full_like(truth.labels, FREE_LABEL)
+    assert describe_occupancy(empty, np.zeros_like(truth.flow)) == ((), {}, False, False)
+    text = format_contents(objects, counts, cones, barriers)
+    assert text.startswith("Nearby: ") and "In the grid: " in text
 
 
 def test_ground_truth_round_trips_through_npz_without_pickle(tmp_path, truths):
