@@ -152,15 +152,30 @@ def plan_noise(seed: int | None, batch: int, samples: int = 1) -> torch.Tensor |
 
 
 @dataclass
+class TextOutput:
+    """One group of text rows of a forward: logits, last hidden states, what the heads said about each row,
+    and the grounding probe's class logits at each written position (``probe_rows``/``probe_voxels``)."""
+
+    lm_logits: torch.Tensor  # [R, L, V], R = B·K text rows, scene by scene
+    text_hidden: torch.Tensor  # [R, L, C_l]
+    facts: HeadFacts | None
+    probe: torch.Tensor | None = None  # [N, classes]
+    probe_rows: torch.Tensor | None = None  # [N]
+    probe_voxels: torch.Tensor | None = None  # [N, 3]
+
+
+@dataclass
 class DrivePIOutput:
-    """One forward's results: F_out, the loss terms (when targets were given) and, with text, its logits,
-    last hidden states and what the heads said about each text row."""
+    """One forward's results: F_out, the loss terms (when targets were given) and each group of text rows."""
 
     features: torch.Tensor  # F_out [B, C, X, Y]
     losses: dict[str, torch.Tensor] = field(default_factory=dict)
-    lm_logits: torch.Tensor | None = None  # [R, L, V], R = B·K text rows, scene by scene
-    text_hidden: torch.Tensor | None = None  # [R, L, C_l]
-    facts: HeadFacts | None = None
+    text: list[TextOutput] = field(default_factory=list)
+
+    @property
+    def lm_logits(self) -> torch.Tensor | None:
+        """The logits of the (first) group of text rows, None without text."""
+        return self.text[0].lm_logits if self.text else None
 
 
 class DrivePI(PreTrainedModel):
@@ -404,38 +419,54 @@ class DrivePI(PreTrainedModel):
         hidden, facts = self.text_forward(ids, cache, self.head_inputs(prefix), slots, plan_noise(plan_seed, 1))
         return self.next_token_logits(hidden[:, -1])[0], facts
 
-    def forward(self, scenes: SceneBatch | PrefixState, text_ids: torch.Tensor | None = None,
-                answer_slots: torch.Tensor | None = None, targets: DenseTargets | None = None,
+    def forward(self, scenes: SceneBatch | PrefixState, text_ids: torch.Tensor | Sequence[torch.Tensor] | None = None,
+                answer_slots: torch.Tensor | Sequence[torch.Tensor] | None = None, targets: DenseTargets | None = None,
                 detach_dense: bool = False, noise: torch.Tensor | None = None) -> DrivePIOutput:
         """The training forward: what serving runs (prefix, heads, question rows over the prefix's cache), in one call.
 
         ``scenes`` is a batch of B scenes, or their cached :class:`PrefixState` (the text stage: the
         prefix is frozen, so it is read instead of recomputed). ``text_ids`` [B·K, L] are K right-padded
-        question + answer rows per scene (scene by scene) with their ``answer_slots`` [B·K]; ``targets``
-        add the dense heads' loss terms; ``detach_dense`` stops them at the LLM's output. ``noise``
-        [B, 1, 6, 2] is the action head's noise for the rows' plans.
+        question + answer rows per scene (scene by scene) with their ``answer_slots`` [B·K] — or a list of
+        such groups, each run over its own copy of the prefix's cache (so short answers are not padded to a
+        caption's length, and one call stays one forward for DistributedDataParallel). ``targets`` add the
+        dense heads' loss terms; ``detach_dense`` stops them at the LLM's output. ``noise`` [B, 1, 6, 2] is
+        the action head's noise for the rows' plans.
         """
-        cache = None
+        groups = [] if text_ids is None else [text_ids] if isinstance(text_ids, torch.Tensor) else list(text_ids)
+        slots = [answer_slots] if isinstance(answer_slots, torch.Tensor) or answer_slots is None else list(answer_slots)
         if isinstance(scenes, PrefixState):
-            cache = scenes.cache() if text_ids is not None else None
+            prefix = scenes
             features = self.bev_decoder(scenes.vision_hidden, scenes.bev)
         else:
-            cache = DynamicCache(config=self.config.text_config) if text_ids is not None else None
+            cache = DynamicCache(config=self.config.text_config) if groups else None
             _, vision, bev = self._prefix(scenes, cache)
             features = self.bev_decoder(vision.detach() if detach_dense else vision, bev)
+            if groups:
+                prefix = PrefixState([layer.keys for layer in cache.layers], [layer.values for layer in cache.layers],
+                                     vision, scenes.ego, scenes.ego_mask, scenes.command)
         inputs = HeadInputs(features, scenes.ego, scenes.ego_mask, scenes.command)
         output = DrivePIOutput(features)
         if targets is not None:
             for head in self.heads.values():
                 output.losses.update(head.loss(inputs, targets))
-        if text_ids is None:
-            return output
-        cache.batch_repeat_interleave(text_ids.shape[0] // scenes.batch_size)
-        # Right padding needs no attention mask: pads come after every real token of their row.
         text_inputs = HeadInputs(features.detach(), scenes.ego, scenes.ego_mask, scenes.command)
-        output.text_hidden, output.facts = self.text_forward(text_ids, cache, text_inputs, answer_slots, noise)
-        output.lm_logits = self.lm_head(output.text_hidden)
+        for ids, group_slots in zip(groups, slots * len(groups) if len(slots) == 1 else slots):
+            output.text.append(self._text_rows(prefix, ids, group_slots, text_inputs, noise))
         return output
+
+    def _text_rows(self, prefix: PrefixState, ids: torch.Tensor, slots: torch.Tensor | None, inputs: HeadInputs,
+                   noise: torch.Tensor | None) -> TextOutput:
+        """One group of training rows over a copy of the prefix's cache (gradients flow into the copy's source)."""
+        cache = DynamicCache(ddp_cache_data=list(zip(prefix.keys, prefix.values)))
+        cache.batch_repeat_interleave(ids.shape[0] // prefix.batch_size)
+        # Right padding needs no attention mask: pads come after every real token of their row.
+        hidden, facts = self.text_forward(ids, cache, inputs, slots, noise)
+        out = TextOutput(self.lm_head(hidden), hidden, facts)
+        if self.grounding is not None and self.grounding.probe is not None:
+            rows, cols, voxels = self.layout.written_positions(ids)
+            if len(rows):
+                out.probe, out.probe_rows, out.probe_voxels = self.grounding.probe(hidden[rows, cols]), rows, voxels
+        return out
 
     # ------------------------------------------------------------------------------------------ high level
 

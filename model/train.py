@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,14 +35,15 @@ import torch
 import torch.nn.functional as F
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
-from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
 
 from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS
 
 from . import prompts
 from .checkpoint import DEFAULT_DIR, build_model, load_model
 from .config import DrivePIConfig
-from .drivepi import DrivePI, DrivePIOutput, PrefixState, row_scenes
+from .drivepi import DrivePI, DrivePIOutput, PrefixState, TextOutput, row_scenes
 from .grounding import NEARBY_CUE, plan_action
 from .heads import DenseTargets
 from .losses import LM_IGNORE_INDEX, total_loss
@@ -117,24 +119,87 @@ class Sample:
     qa: list[dict]
 
 
-class WorldStream(IterableDataset):
-    """Scenes ``start, start+1, …`` of the world seeded by ``seed``, each with QA from its own rng."""
+def world_sample(config: DrivePIConfig, seed: int, index: int, qa: QAConfig) -> Sample:
+    """Scene ``index`` of the world seeded by ``seed``, with QA from its own rng."""
+    scene_rng_seed = scene_seed(seed, index)
+    scene, truth = generate_scene(scene_rng_seed, WorldConfig(), name=f"train_{index:06d}")
+    records = generate_qa(truth, np.random.default_rng(scene_rng_seed), qa)
+    return Sample(preprocess([scene], config), torch.from_numpy(truth.labels), torch.from_numpy(truth.flow),
+                  torch.tensor(trajectory_steps(truth.trajectory)), records)
 
-    def __init__(self, config: DrivePIConfig, seed: int, start: int, qa: QAConfig) -> None:
-        self.config, self.seed, self.start, self.qa = config, seed, start, qa
+
+class WorldStream(IterableDataset):
+    """Scenes ``start, start+stride, start+2·stride, …`` of the world seeded by ``seed``.
+
+    With ``stride`` = the number of training processes and ``start`` = first scene + rank, every
+    process draws its own scenes; the loader's workers split the process's scenes between them.
+    """
+
+    def __init__(self, config: DrivePIConfig, seed: int, start: int, qa: QAConfig, stride: int = 1) -> None:
+        self.config, self.seed, self.start, self.qa, self.stride = config, seed, start, qa, stride
 
     def __iter__(self) -> Iterator[Sample]:
         info = get_worker_info()
         workers, worker = (info.num_workers, info.id) if info is not None else (1, 0)
         torch.set_num_threads(1)
-        index = self.start + worker
+        index = self.start + worker * self.stride
         while True:
-            seed = scene_seed(self.seed, index)
-            scene, truth = generate_scene(seed, WorldConfig(), name=f"train_{index:06d}")
-            qa = generate_qa(truth, np.random.default_rng(seed), self.qa)
-            yield Sample(preprocess([scene], self.config), torch.from_numpy(truth.labels),
-                         torch.from_numpy(truth.flow), torch.tensor(trajectory_steps(truth.trajectory)), qa)
-            index += workers
+            yield world_sample(self.config, self.seed, index, self.qa)
+            index += workers * self.stride
+
+
+class SceneIndices(Dataset):
+    """The world's scenes at given indices (map-style, for a loader with workers)."""
+
+    def __init__(self, config: DrivePIConfig, seed: int, indices: list[int], qa: QAConfig) -> None:
+        self.config, self.seed, self.indices, self.qa = config, seed, indices, qa
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, position: int) -> tuple[int, Sample]:
+        torch.set_num_threads(1)
+        index = self.indices[position]
+        return index, world_sample(self.config, self.seed, index, self.qa)
+
+
+@dataclass(frozen=True)
+class Processes:
+    """Where this process stands among the training processes of a ``torchrun`` launch (alone: 0 of 1).
+
+    torch's own distributed stack does the work: ``init_process_group`` (gloo on the CPU, NCCL on CUDA)
+    from torchrun's environment, DistributedDataParallel for the gradients.
+    """
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @classmethod
+    def from_environment(cls, device: str) -> Processes:
+        world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        if world_size == 1:
+            return cls()
+        backend = "nccl" if torch.device(device).type == "cuda" else "gloo"
+        if not torch.distributed.is_initialized():
+            torch.distributed.init_process_group(backend)
+        return cls(torch.distributed.get_rank(), world_size, int(os.environ.get("LOCAL_RANK", "0")))
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world_size > 1:
+            torch.distributed.barrier()
+
+    def mean(self, value: torch.Tensor) -> float:
+        """The mean of a scalar over the processes (for the log)."""
+        if self.world_size == 1:
+            return value.item()
+        value = value.detach().clone().float()
+        torch.distributed.all_reduce(value)
+        return value.item() / self.world_size
 
 
 def collate(samples: list[Sample]) -> list[Sample]:
@@ -195,10 +260,12 @@ def sample_rows(records: list[dict], tasks: frozenset[str], count: int, rng: np.
 
 
 def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], questions: int,
-                  rng: np.random.Generator, dense_through_llm: bool = True) -> dict[str, torch.Tensor]:
+                  rng: np.random.Generator, dense_through_llm: bool = True,
+                  forward: Callable[..., DrivePIOutput] | None = None) -> dict[str, torch.Tensor]:
     """Loss terms of one batch of world scenes: ``DrivePI.forward`` with the dense targets and K answers per scene.
 
-    ``dense_through_llm=False`` stops the dense losses' gradients at the LLM's vision hidden states.
+    ``dense_through_llm=False`` stops the dense losses' gradients at the LLM's vision hidden states;
+    ``forward`` is the model's DistributedDataParallel wrapper when training on several processes.
     """
     device = model.device
     batch = SceneBatch.collate([s.batch for s in samples]).to(device)
@@ -213,39 +280,29 @@ def training_step(model: DrivePI, samples: list[Sample], tasks: frozenset[str], 
         rows = [row for s in samples for row in sample_rows(s.qa, text_tasks, questions, rng)]
         ids, labels, slots, _ = encode_rows(model, rows)
         ids, labels, slots = ids.to(device), labels.to(device), slots.to(device)
-    output = model(batch, ids, slots, targets, detach_dense=not dense_through_llm)
+    output = (forward or model)(batch, ids, slots, targets, detach_dense=not dense_through_llm)
     terms = dict(output.losses)
     if text_tasks:
-        terms.update(text_terms(model, output, ids, labels, None,
-                                torch.stack([s.labels for s in samples]).long().to(device)))
-    return terms
-
-
-def text_terms(model: DrivePI, output: DrivePIOutput, ids: torch.Tensor, labels: torch.Tensor,
-               weights: torch.Tensor | None, truth: torch.Tensor | None) -> dict[str, torch.Tensor]:
-    """The LM term of a forward's text rows, and the grounding probe's where the model has one and truth is known."""
-    terms = {"lm": sequence_lm_loss(output.lm_logits, labels, weights)}
-    if truth is not None and model.grounding is not None and model.grounding.probe is not None:
-        grounding = grounding_loss(model, ids, output.text_hidden, truth)
+        terms["lm"] = sequence_lm_loss(output.lm_logits, labels)
+        grounding = grounding_loss(output.text[0], torch.stack([s.labels for s in samples]).long().to(device))
         if grounding is not None:
             terms["ground"] = grounding
     return terms
 
 
-def grounding_loss(model: DrivePI, ids: torch.Tensor, hidden: torch.Tensor, labels: torch.Tensor) -> torch.Tensor | None:
+def grounding_loss(text: TextOutput, labels: torch.Tensor) -> torch.Tensor | None:
     """Cross-entropy of the voxel's class, probed from the hidden state at each written position's ``</OCC>``.
 
-    ``ids``/``hidden`` [R, L(, C_l)] are question rows, ``labels`` [S, X, Y, Z] their scenes' truth (rows
+    ``text`` is a forward's group of question rows, ``labels`` [S, X, Y, Z] their scenes' truth (rows
     scene by scene, as :func:`row_scenes` reads them). Without
     it the answer has to learn, at once, to compute the answer at ``</OCC>`` and to read it from there,
     and neither gets a gradient until the other exists: the status answers sat at "Yes." for 900 steps.
     """
-    rows, cols, voxels = model.layout.written_positions(ids)
-    if not len(rows):
+    if text.probe is None:
         return None
-    i, j, k = voxels.unbind(dim=1)
-    logits = model.grounding.probe(hidden[rows, cols])  # (N, classes)
-    return F.cross_entropy(logits.float(), labels[row_scenes(rows, ids.shape[0], labels.shape[0]), i, j, k])
+    i, j, k = text.probe_voxels.unbind(dim=1)
+    scenes = row_scenes(text.probe_rows, text.lm_logits.shape[0], labels.shape[0])
+    return F.cross_entropy(text.probe.float(), labels[scenes, i, j, k])
 
 
 # ---------------------------------------------------------------------------------------------- text stage
@@ -267,15 +324,14 @@ class PrefixCache:
     def __len__(self) -> int:
         return len(list(self.directory.glob("scene_*.safetensors"))) if self.directory.is_dir() else 0
 
-    def build(self, model: DrivePI, seed: int, count: int, workers: int) -> None:
-        """Encode scenes ``0 … count−1`` of the training world (resuming where a killed build stopped)."""
+    def build(self, model: DrivePI, seed: int, count: int, workers: int, processes: Processes = Processes()) -> None:
+        """Encode scenes ``0 … count−1`` of the training world, each process its share (resuming where a killed
+        build stopped); every process returns once all are written."""
         self.directory.mkdir(parents=True, exist_ok=True)
-        start = len(self)
-        if start >= count:
-            return
-        stream = WorldStream(model.config, seed, start, TEXT_QA)
-        loader = DataLoader(stream, batch_size=None, num_workers=workers, prefetch_factor=2 if workers else None)
-        for index, sample in zip(range(start, count), loader):
+        missing = [i for i in range(processes.rank, count, processes.world_size) if not self.path(i).is_file()]
+        loader = DataLoader(SceneIndices(model.config, seed, missing, TEXT_QA), batch_size=None, num_workers=workers,
+                            prefetch_factor=2 if workers else None)
+        for done, (index, sample) in enumerate(loader, 1):
             prefix = model.encode(sample.batch)
             nearby = model.describe_surroundings(prefix)  # the caption's head-written part, fixed while the heads are
             tensors = {"vision_hidden": prefix.vision_hidden, "ego": prefix.ego, "ego_mask": prefix.ego_mask,
@@ -286,8 +342,10 @@ class PrefixCache:
             save_file({name: t.contiguous().cpu() for name, t in tensors.items()}, str(partial),
                       metadata={"qa": json.dumps(sample.qa), "nearby": nearby})
             partial.rename(self.path(index))
-            print(f"\rprefix cache: {index + 1}/{count} scenes", end="", file=sys.stderr, flush=True)
-        print(file=sys.stderr)
+            print(f"\rprefix cache: {done}/{len(missing)} scenes", end="", file=sys.stderr, flush=True)
+        if missing:
+            print(file=sys.stderr)
+        processes.barrier()
 
     def load(self, index: int, device: torch.device) -> tuple[PrefixState, list[dict]]:
         """A scene's prefix state and its QA records; its caption records end as its heads describe it."""
@@ -384,21 +442,18 @@ def text_stage_rows(model: DrivePI, prefix: PrefixState, qa: list[list[dict]], m
 
 
 def text_stage_step(model: DrivePI, prefix: PrefixState, qa: list[list[dict]], mix: dict[str, int],
-                    weights: np.ndarray, rng: np.random.Generator) -> dict[str, torch.Tensor]:
-    """Loss terms of one text-stage batch of cached scenes: one forward per row length group, same prefix."""
+                    weights: np.ndarray, rng: np.random.Generator,
+                    forward: Callable[..., DrivePIOutput] | None = None) -> dict[str, torch.Tensor]:
+    """Loss terms of one text-stage batch of cached scenes: one forward, a row group per answer length."""
     noise = torch.randn(prefix.batch_size, 1, NUM_WAYPOINTS, 2, device=model.device)
-    groups = text_stage_rows(model, prefix, qa, mix, weights, noise, rng)
-    terms: dict[str, torch.Tensor] = {}
-    total_rows = sum(len(rows) for rows in groups)
-    for name, rows in zip(("lm", "lm_long"), groups):
-        if not rows:
-            continue
-        ids, labels, slots, row_weights = (t.to(model.device) for t in encode_rows(model, rows))
-        output = model(prefix, ids, slots, noise=noise)
-        # Each group's share of the rows, so the LM term is the mean over all rows of the step.
-        terms[name] = sequence_lm_loss(output.lm_logits, labels, row_weights) * (len(rows) / total_rows)
-    terms["lm"] = terms.pop("lm", 0.0) + terms.pop("lm_long", 0.0)
-    return terms
+    groups = [encode_rows(model, rows) for rows in text_stage_rows(model, prefix, qa, mix, weights, noise, rng) if rows]
+    groups = [[t.to(model.device) for t in group] for group in groups]
+    output = (forward or model)(prefix, [ids for ids, *_ in groups], [slots for _, _, slots, _ in groups], noise=noise)
+    total_rows = sum(len(ids) for ids, *_ in groups)
+    # Each group's share of the rows, so the LM term is the mean over all rows of the step.
+    lm = sum(sequence_lm_loss(text.lm_logits, labels, row_weights) * (len(ids) / total_rows)
+             for text, (ids, labels, _, row_weights) in zip(output.text, groups))
+    return {"lm": lm}
 
 
 def trainable_parameters(model: DrivePI, stage: str) -> list[torch.nn.Parameter]:
@@ -434,16 +489,25 @@ def learning_rate(step: int, total: int, peak: float, warmup: int) -> float:
 
 
 class Trainer:
-    """Runs the stages, checkpointing (model, optimizer, position) every ``checkpoint_every`` steps."""
+    """Runs the stages, checkpointing (model, optimizer, position) every ``checkpoint_every`` steps.
+
+    Under ``torchrun --nproc-per-node N`` (or torchrun's multi-node rendezvous) every process trains on
+    its own scenes through DistributedDataParallel, so a step sees N × ``batch_size`` scenes; process 0
+    alone writes the log, the plot and the checkpoints. The checkpoint records the next scene to draw,
+    so a run resumes with any number of processes without seeing a scene twice.
+    """
 
     def __init__(self, config: TrainConfig) -> None:
         self.config = config
+        self.processes = Processes.from_environment(config.device)
         self.out_dir = Path(config.out_dir)
         self.checkpoint_dir = self.out_dir / "checkpoint"
         self.log_path = self.out_dir / "losses.jsonl"
         torch.set_num_threads(config.threads)
         state_path = self.checkpoint_dir / "trainer_state.json"
         self.state = json.loads(state_path.read_text()) if state_path.is_file() else {"step": 0}
+        # Checkpoints from before multi-process training were single-process: batch_size scenes a step.
+        self.next_scene = self.state.get("next_scene", self.state["step"] * config.batch_size)
         if self.state["step"]:
             self.model = load_model(self.checkpoint_dir)
         elif config.init is not None:
@@ -451,7 +515,10 @@ class Trainer:
         else:
             model_config = DrivePIConfig.from_pretrained(DEFAULT_DIR)
             self.model = build_model(model_config, load_tokenizer(DEFAULT_DIR), seed=config.seed)
-        self.model.to(config.device)
+        device = torch.device(config.device)
+        if device.type == "cuda" and device.index is None and self.processes.world_size > 1:
+            device = torch.device("cuda", self.processes.local_rank)
+        self.model.to(device)
 
     def stage_at(self, step: int) -> tuple[str, int, int]:
         """(stage, step within it, its length) of global ``step``."""
@@ -463,76 +530,93 @@ class Trainer:
         raise ValueError(f"step {step} is past the last stage")
 
     def train(self) -> DrivePI:
-        config, model = self.config, self.model
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        (self.out_dir / "train_config.json").write_text(json.dumps(asdict(config), indent=2))
+        config, model, processes = self.config, self.model, self.processes
+        main = processes.is_main
+        if main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            (self.out_dir / "train_config.json").write_text(json.dumps(asdict(config), indent=2))
         start = self.state["step"]
-        self._forget_steps_after(start)
-        progress = _progress_bar(config.total_steps, start)
-        optimizer, current_stage = None, None
+        if main:
+            self._forget_steps_after(start)
+        progress = _progress_bar(config.total_steps, start) if main else lambda stage, record: None
+        optimizer, current_stage, forward = None, None, None
         model.train()
         step = start
         for samples in self._batches(start):
             stage, stage_step, stage_length = self.stage_at(step)
             if stage != current_stage:
-                optimizer = torch.optim.AdamW(trainable_parameters(model, stage), lr=config.lr[stage],
-                                              weight_decay=config.weight_decay)
+                chosen = trainable_parameters(model, stage)
+                optimizer = torch.optim.AdamW(chosen, lr=config.lr[stage], weight_decay=config.weight_decay)
                 if stage_step > 0:
                     _load_optimizer(optimizer, model, self.checkpoint_dir / "optimizer.safetensors")
+                # DistributedDataParallel syncs what requires a gradient when it is made: one per stage.
+                forward = None if processes.world_size == 1 else DistributedDataParallel(
+                    model, find_unused_parameters=True)
                 current_stage = stage
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(stage_step, stage_length, config.lr[stage], config.warmup_steps)
-            rng = np.random.default_rng([config.seed, step])
+            rng = np.random.default_rng([config.seed, step] + ([processes.rank] if processes.rank else []))
             # The action head draws its diffusion timesteps and noise from torch's global RNG: seed it per
             # step too, or a resumed run would not repeat the uninterrupted one.
             torch.manual_seed(int(rng.integers(1 << 62)))
             started = time.perf_counter()
             if stage == "text":
                 prefix, qa = samples
-                terms = text_stage_step(model, prefix, qa, config.text_mix, self.action_weights, rng)
+                terms = text_stage_step(model, prefix, qa, config.text_mix, self.action_weights, rng, forward)
             else:
-                terms = training_step(model, samples, STAGE_TASKS[stage], config.questions_per_scene, rng)
+                terms = training_step(model, samples, STAGE_TASKS[stage], config.questions_per_scene, rng,
+                                      forward=forward)
+                self.next_scene += config.batch_size * processes.world_size
             loss = total_loss(terms)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(optimizer.param_groups[0]["params"], config.grad_clip)
             optimizer.step()
             step += 1
-            record = {"step": step, "stage": stage, "loss": loss.item(), "seconds": time.perf_counter() - started,
-                      **{k: v.item() for k, v in terms.items()}}
-            with self.log_path.open("a") as log:
-                log.write(json.dumps(record) + "\n")
+            # "loss" is the mean over the processes; the terms are process 0's own.
+            record = {"step": step, "stage": stage, "loss": processes.mean(loss),
+                      "seconds": time.perf_counter() - started, **{k: v.item() for k, v in terms.items()}}
+            if main:
+                with self.log_path.open("a") as log:
+                    log.write(json.dumps(record) + "\n")
             progress(stage, record)
             last_of_stage = stage_step + 1 == stage_length
-            if step % config.checkpoint_every == 0 or last_of_stage or step == config.total_steps:
+            if main and (step % config.checkpoint_every == 0 or last_of_stage or step == config.total_steps):
                 self.save(step, optimizer)
-        plot_losses(self.log_path, self.out_dir / "loss.png")
+        processes.barrier()
+        if main:
+            plot_losses(self.log_path, self.out_dir / "loss.png")
         model.eval()
         return model
 
     def _batches(self, start: int) -> Iterator[Any]:
         """Each step's input from ``start`` on: world scenes for the world stages, then cached prefixes."""
-        config = self.config
+        config, processes = self.config, self.processes
         world_steps = sum(n for name, n in config.stages if name != "text")
         if start < world_steps:
-            stream = WorldStream(self.model.config, config.seed, start * config.batch_size, QAConfig())
+            stream = WorldStream(self.model.config, config.seed, self.next_scene + processes.rank, QAConfig(),
+                                 stride=processes.world_size)
             loader = DataLoader(stream, batch_size=config.batch_size, collate_fn=collate,
                                 num_workers=config.loader_workers,
                                 prefetch_factor=2 if config.loader_workers else None, persistent_workers=False)
             yield from (samples for _, samples in zip(range(start, world_steps), loader))
         if config.total_steps <= max(start, world_steps):
             return
+        if config.text_batch_size * processes.world_size > config.text_scenes:
+            raise ValueError(f"text_scenes: {config.text_scenes} cached scenes cannot fill {processes.world_size} "
+                             f"processes × {config.text_batch_size} distinct scenes a step")
         cache = PrefixCache(self.out_dir / "prefixes")
-        with torch.no_grad():
-            cache.build(self.model, config.seed + 1, config.text_scenes, config.loader_workers)  # scenes of their own
+        with torch.no_grad():  # scenes of their own (seed + 1), so the heads' readouts are as on unseen scenes
+            cache.build(self.model, config.seed + 1, config.text_scenes, config.loader_workers, processes)
         counts = np.zeros(len(prompts.ACTIONS))
         scene_qa = [cache.load(index, torch.device("cpu"))[1] for index in range(config.text_scenes)]
         for records in scene_qa:
             counts[[prompts.parse_action(r["answer"]) for r in records if r["task"] == "action"]] += 1
         self.action_weights = action_weights(counts)
         for step in range(max(start, world_steps), config.total_steps):
-            picks = np.random.default_rng([config.seed, step, 1]).choice(config.text_scenes, config.text_batch_size,
-                                                                        replace=False)
+            batch = config.text_batch_size
+            picks = np.random.default_rng([config.seed, step, 1]).choice(
+                config.text_scenes, batch * processes.world_size, replace=False)[processes.rank * batch :][:batch]
             states = [cache.load(int(index), self.model.device)[0] for index in picks]
             yield PrefixState.concat(states), [scene_qa[int(index)] for index in picks]
 
@@ -551,7 +635,7 @@ class Trainer:
         self.model.config.trained = True
         self.model.save_pretrained(partial)
         _save_optimizer(optimizer, self.model, partial / "optimizer.safetensors")
-        (partial / "trainer_state.json").write_text(json.dumps({"step": step}))
+        (partial / "trainer_state.json").write_text(json.dumps({"step": step, "next_scene": self.next_scene}))
         if self.checkpoint_dir.exists():
             old = self.checkpoint_dir.with_name("checkpoint.old")
             self.checkpoint_dir.rename(old)

@@ -238,7 +238,7 @@ def test_train_command_trains_on_the_named_device(tmp_path, small_checkpoint):
                "--init", str(small_checkpoint), "--steps", "encoder=1", "--batch-size", "1", "--loader-workers", "0"]
     result = subprocess.run([*command, "--device", "cpu"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
-    assert json.loads((tmp_path / "run" / "checkpoint" / "trainer_state.json").read_text()) == {"step": 1}
+    assert json.loads((tmp_path / "run" / "checkpoint" / "trainer_state.json").read_text()) == {"step": 1, "next_scene": 1}
     fresh = [*command, "--out", str(tmp_path / "fresh")]  # the last --out wins: a run that has not started
     refused = subprocess.run([*fresh, "--init-set", "use_bev_skpi=true"], capture_output=True, text=True, timeout=120)
     assert refused.returncode != 0 and "use_bev_skpi: not a DrivePI config field" in refused.stderr
@@ -248,20 +248,49 @@ def test_train_command_trains_on_the_named_device(tmp_path, small_checkpoint):
         assert refused.returncode != 0 and f"device: '{device}'" in refused.stderr and reason in refused.stderr
 
 
-def test_the_grounding_probe_reads_the_written_voxels_class(small_checkpoint):
+def test_the_grounding_probe_reads_the_written_voxels_class(small_checkpoint, samples):
     model = load_model(small_checkpoint)
     layout = model.layout
     ids = torch.tensor([layout.question_ids("Is the position <OCC>(120, 34, 5)</OCC> occupied?"),
                         layout.question_ids("Is the position <OCC>(210, 34, 5)</OCC> occupied?")])  # off the grid
-    rows, cols, voxels = layout.written_positions(ids)
-    assert rows.tolist() == [0] and voxels.tolist() == [[120, 34, 5]] and ids[0, cols[0]] == layout.occ_close_id
-    hidden = torch.zeros(2, ids.shape[1], model.config.text_config.hidden_size)
-    labels = torch.full((2, *model.config.occupancy_grid), 16)
-    labels[0, 120, 34, 5] = 3
+    slots = torch.full((2,), ids.shape[1] - 1)
     with torch.no_grad():
         model.grounding.probe.weight.zero_()
         model.grounding.probe.bias.copy_(torch.nn.functional.one_hot(torch.tensor(3), model.config.num_classes) * 10.0)
-    assert grounding_loss(model, ids, hidden, labels) < 1e-3  # the probe names class 3, the voxel's class
+        both, off_grid = model(samples[0].batch, ids, slots).text[0], model(samples[0].batch, ids[1:], slots[1:]).text[0]
+    assert both.probe_rows.tolist() == [0] and both.probe_voxels.tolist() == [[120, 34, 5]]
+    labels = torch.full((1, *model.config.occupancy_grid), 16)
+    labels[0, 120, 34, 5] = 3
+    assert grounding_loss(both, labels) < 1e-3  # the probe names class 3, the voxel's class
     labels[0, 120, 34, 5] = 16
-    assert grounding_loss(model, ids, hidden, labels) > 5.0
-    assert grounding_loss(model, ids[1:], hidden[1:], labels[1:]) is None  # no in-grid position: no term
+    assert grounding_loss(both, labels) > 5.0
+    assert grounding_loss(off_grid, labels) is None  # no in-grid position: no term
+
+
+def test_torchrun_trains_on_two_processes_and_resumes_on_one(tmp_path, small_checkpoint):
+    """DistributedDataParallel over gloo: one log and one checkpoint, the processes' scenes apart, and a
+    resume with another process count that carries on with the scenes nobody has drawn."""
+    out = tmp_path / "run"
+    train = [sys.executable, "-c", "from drivepi.service.cli import main; main()", "train", "--out", str(out),
+             "--init", str(small_checkpoint), "--batch-size", "1", "--loader-workers", "0", "--questions", "2",
+             "--text-scenes", "2", "--text-batch-size", "1", "--checkpoint-every", "1"]
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "--no-python"]
+    result = subprocess.run([*torchrun, *train, "--steps", "encoder=2,text=1"], capture_output=True, text=True,
+                            timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    records = [json.loads(line) for line in (out / "losses.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2, 3]  # written by process 0 alone
+    state = json.loads((out / "checkpoint" / "trainer_state.json").read_text())
+    assert state == {"step": 3, "next_scene": 4}  # 2 steps × 2 processes × 1 scene
+    assert len(PrefixCache(out / "prefixes")) == 2  # each process built its share
+    resumed = subprocess.run([*train, "--steps", "encoder=4"], capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert json.loads((out / "checkpoint" / "trainer_state.json").read_text()) == {"step": 4, "next_scene": 5}
+
+
+def test_each_process_draws_its_own_scenes(small_config):
+    def indices(start: int, stride: int) -> list[int]:
+        stream = WorldStream(small_config, seed=0, start=start, qa=QAConfig(), stride=stride)
+        return [int(sample.qa[0]["scene"].split("_")[-1]) for _, sample in zip(range(3), stream)]
+
+    assert indices(10, 2) == [10, 12, 14] and indices(11, 2) == [11, 13, 15]
