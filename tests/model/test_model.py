@@ -65,7 +65,7 @@ def test_forward_output_and_loss_terms(model, scenes):
     batch = preprocess(scenes[:1], model.config)
     with torch.no_grad():
         out = model(batch)
-        assert out.lm_logits is None and out.losses == {} and out.facts is None
+        assert out.lm_logits is None and out.losses == {} and out.text == []
         assert out.features.shape == (1, model.config.bev_channels, model.config.bev_size, model.config.bev_size)
         # The heads read what the forward gives them, and say what the serving path says.
         inputs = HeadInputs(out.features, batch.ego, batch.ego_mask, batch.command)
