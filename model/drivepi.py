@@ -226,6 +226,11 @@ class DrivePI(PreTrainedModel):
         elif isinstance(module, DrivePI) and module.layer_weights is not None:
             init.zeros_(module.layer_weights)
 
+    @property
+    def context_length(self) -> int:
+        """Positions the LLM takes: prefix, question and answer together."""
+        return int(self.config.text_config.max_position_embeddings)
+
     def attach_tokenizer(self, tokenizer: PreTrainedTokenizerBase) -> None:
         self.layout = PromptLayout(tokenizer, self.config)
         self.config.vision_token_id = self.layout.vision_id

@@ -161,15 +161,18 @@ def generate(model: DrivePI, prefix: PrefixState, question: str, params: Samplin
     """
     if prefix.batch_size != 1:
         raise ValueError("generate() takes the prefix of a single scene; see PrefixState.select")
-    question_ids = model.layout.question_ids(question)
-    limit = model.config.text_config.max_position_embeddings
+    layout, tokenizer = model.layout, model.tokenizer
+    if layout is None or tokenizer is None:
+        raise ValueError("the model has no tokenizer: load it with from_pretrained or build_model")
+    question_ids = layout.question_ids(question)
+    limit = model.context_length
     if prefix.length + len(question_ids) + params.max_new_tokens > limit:
         raise ValueError(f"question: too long ({len(question_ids)} tokens) for the {limit}-token context")
     cache = prefix.cache()
     logits, facts = model.start_answer(prefix, question_ids, cache, plan_seed(params))
-    text = SequenceText(model.tokenizer, params, model.layout.stop_ids)
+    text = SequenceText(tokenizer, params, layout.stop_ids)
     sampler = TokenSampler(params)
-    writer = AnswerWriter(model.tokenizer, facts.row(0), describe=lambda: model.describe_surroundings(prefix))
+    writer = AnswerWriter(tokenizer, facts.row(0), describe=lambda: model.describe_surroundings(prefix))
     while True:
         token = writer.next(sampler, logits)
         piece = text.add(token)

@@ -16,11 +16,11 @@ from drivepi.clients.wire import FREE_LABEL
 from drivepi.model import prompts
 from drivepi.model.world import WorldConfig, generate_scene, load_ground_truth, save_ground_truth
 from drivepi.model.world.dataengine import (
-    describe_occupancy,
-    format_contents,
     QAConfig,
     describe,
+    describe_occupancy,
     format_caption,
+    format_contents,
     generate_qa,
     parse_caption,
     sample_positions,
