@@ -72,17 +72,27 @@ class SceneBatch:
         return SceneBatch(**{name: move(getattr(self, name)) for name in self.__dataclass_fields__})
 
 
+MAX_IMAGE_PIXELS = 40_000_000  # a camera frame: nuScenes' are 1600×900 (1.4 M)
+
+
 def decode_image(data: bytes, size: tuple[int, int], name: str) -> tuple[np.ndarray, float, float]:
     """JPEG/PNG bytes → RGB float array [3, H, W] at ``size`` (H, W), plus the x and y scale factors."""
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(io.BytesIO(data)) as image:
+            # Pillow only warns between its pixel limit and twice it: refuse before decoding instead.
+            if image.width * image.height > MAX_IMAGE_PIXELS:
+                raise WireError(name, f"{image.width}×{image.height} pixels is more than {MAX_IMAGE_PIXELS:,}")
             rgb = image.convert("RGB")
             width, height = rgb.size
             resized = rgb.resize((size[1], size[0]), Image.Resampling.BILINEAR)
+    except WireError:
+        raise
     except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as exc:
         raise WireError(name, f"cannot be decoded as an image ({exc})") from exc
+    except Exception as exc:  # a damaged container surfaces as whatever the decoder raises (SyntaxError for PNG)
+        raise WireError(name, f"cannot be decoded as an image ({type(exc).__name__})") from exc
     array = np.asarray(resized, dtype=np.float32).transpose(2, 0, 1) / 255.0  # (3, H, W)
     return array, size[1] / width, size[0] / height
 
