@@ -41,7 +41,19 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     train.add_argument("--device", default="cpu", help="where to train: cpu, cuda, cuda:1 (fp32)")
     train.add_argument("--loader-workers", type=int, default=1, help="processes generating scenes (a GPU needs several)")
+    train.add_argument("--data", default=None, metavar="DIR",
+                       help="read the world stages' scenes from a shard dataset (drivepi dataset) instead of generating them")
     train.set_defaults(func=run_train)
+
+    dataset = subparsers.add_parser("dataset", help="write training scenes once, as shards for drivepi train --data")
+    dataset.add_argument("--out", required=True, help="dataset directory (a killed run resumes where it stopped)")
+    dataset.add_argument("--scenes", type=int, required=True, help="scenes 0 … N−1 of the training world")
+    dataset.add_argument("--seed", type=int, default=0, help="world seed: the one drivepi train --seed will use")
+    dataset.add_argument("--shard-size", type=int, default=64, help="scenes per shard file")
+    dataset.add_argument("--workers", type=int, default=1, help="processes generating scenes")
+    dataset.add_argument("--model", default=None, help="checkpoint whose preprocessing (image size) the shards fit "
+                                                      "(default: the embedded model's)")
+    dataset.set_defaults(func=run_dataset)
 
     evaluate = subparsers.add_parser("eval", help="the paper's tables on held-out world scenes")
     evaluate.add_argument("--model", default=None, help="checkpoint directory (default: the embedded model)")
@@ -142,7 +154,7 @@ def run_train(args: argparse.Namespace) -> None:
                              batch_size=args.batch_size, questions_per_scene=args.questions,
                              checkpoint_every=args.checkpoint_every, threads=args.threads, device=args.device,
                              loader_workers=args.loader_workers, text_scenes=args.text_scenes,
-                             text_batch_size=args.text_batch_size)
+                             text_batch_size=args.text_batch_size, data=args.data)
         trainer = Trainer(config)
     except ValueError as error:
         raise SystemExit(str(error)) from None
@@ -150,6 +162,21 @@ def run_train(args: argparse.Namespace) -> None:
         print(f"resuming {args.out} at step {trainer.state['step']} of {config.total_steps}", file=sys.stderr)
     trainer.train()
     print(f"wrote {trainer.checkpoint_dir} and {trainer.out_dir / 'loss.png'}")
+
+
+def run_dataset(args: argparse.Namespace) -> None:
+    from .checkpoint import DEFAULT_DIR
+    from .config import DrivePIConfig
+    from .dataset import write_shards
+
+    if args.scenes < 1 or args.shard_size < 1:
+        raise SystemExit("--scenes and --shard-size must be at least 1")
+    try:
+        config = DrivePIConfig.from_pretrained(args.model or DEFAULT_DIR)
+        out = write_shards(config, args.out, args.scenes, args.seed, args.shard_size, args.workers)
+    except (ValueError, OSError) as error:
+        raise SystemExit(f"dataset: {error}") from None
+    print(f"wrote {args.scenes} scenes to {out}")
 
 
 def run_eval(args: argparse.Namespace) -> None:
