@@ -186,36 +186,35 @@ def describe_occupancy(labels: np.ndarray, flow: np.ndarray, radius: float = 30.
                        min_cells: int = 3) -> tuple[tuple[CaptionObject, ...], dict[str, int], bool, bool]:
     """What a caption says about the surroundings, read from an occupancy grid and its flow instead of boxes.
 
-    Each agent is a connected group (8-neighbours in the bird's-eye view) of voxels of one movable class,
-    of at least ``min_cells`` cells; it stands at the group's centroid and moves at its mean flow. So
-    the model's captions can state what its own occupancy and flow heads predict (``grounding.py``).
+    Each agent is a connected group (8-neighbours in the bird's-eye view) of movable-class voxels of at
+    least ``min_cells`` cells, named by its most common class (a predicted car is often part car, part
+    truck); it stands at the group's centroid and moves at its mean flow. So the model's captions can
+    state what its own occupancy and flow heads predict (``grounding.py``).
     Returns (nearest objects, counts per class, traffic cones present, barriers present).
     """
     from scipy import ndimage
 
-    centres = (np.arange(labels.shape[0]) + 0.5) * VOXEL_SIZE + RANGE_MIN[0], \
-        (np.arange(labels.shape[1]) + 0.5) * VOXEL_SIZE + RANGE_MIN[1]
+    movable = labels < len(MOVABLE_CLASSES)  # (X, Y, Z)
+    groups, count = ndimage.label(movable.any(axis=2), structure=np.ones((3, 3)))
+    x_centres = (np.arange(labels.shape[0]) + 0.5) * VOXEL_SIZE + RANGE_MIN[0]
+    y_centres = (np.arange(labels.shape[1]) + 0.5) * VOXEL_SIZE + RANGE_MIN[1]
     found: list[tuple[float, CaptionObject]] = []
     counts: dict[str, int] = {}
-    for label, name in enumerate(MOVABLE_CLASSES):
-        member = labels == label  # (X, Y, Z)
-        groups, count = ndimage.label(member.any(axis=2), structure=np.ones((3, 3)))
-        kept = 0
-        for group in range(1, count + 1):
-            cells = np.argwhere(groups == group)
-            if len(cells) < min_cells:
-                continue
-            kept += 1
-            x, y = centres[0][cells[:, 0]].mean(), centres[1][cells[:, 1]].mean()
-            voxels = member & (groups == group)[:, :, None]
+    for group in range(1, count + 1):
+        cells = np.argwhere(groups == group)
+        if len(cells) < min_cells:
+            continue
+        voxels = movable & (groups == group)[:, :, None]
+        name = MOVABLE_CLASSES[int(np.bincount(labels[voxels], minlength=len(MOVABLE_CLASSES)).argmax())]
+        counts[name] = counts.get(name, 0) + 1
+        x, y = x_centres[cells[:, 0]].mean(), y_centres[cells[:, 1]].mean()
+        distance = float(np.hypot(x, y))
+        if distance <= radius:
             speed = float(np.linalg.norm(flow[voxels].astype(np.float64).mean(axis=0)))
-            distance = float(np.hypot(x, y))
-            if distance <= radius:
-                found.append((distance, CaptionObject(name, round(distance, 1), _direction(x, y), _speed(speed))))
-        if kept:
-            counts[name] = kept
+            found.append((distance, CaptionObject(name, round(distance, 1), _direction(x, y), _speed(speed))))
     found.sort(key=lambda item: item[0])
-    return (tuple(item for _, item in found[:max_objects]), counts,
+    ordered = {name: counts[name] for name in MOVABLE_CLASSES if name in counts}  # as the box captions list them
+    return (tuple(item for _, item in found[:max_objects]), ordered,
             bool((labels == CLASSES.index("traffic_cone")).any()), bool((labels == CLASSES.index("barrier")).any()))
 
 
