@@ -4,7 +4,7 @@ On the fly, a loader worker runs the world generator (:class:`WorldStream`). Wit
 waits on it (:class:`ShardStream`, ``drivepi dataset``).
 
 A shard is one safetensors file of ``shard_size`` training samples, each as the trainer consumes it
-(preprocessed sensor tensors, images as uint8, the labels, the flow of its moving voxels, the trajectory
+(preprocessed sensor tensors, the labels, the flow of its moving voxels, the trajectory
 steps) with its QA records in the file's metadata. Scene ``g`` of a dataset is scene ``g`` of the world
 seeded by the dataset's seed, so a run reading the shards sees exactly what a run generating on the
 fly would see (tested), until it wraps around for another epoch.
@@ -97,11 +97,11 @@ BATCH_FIELDS = ("points", "intrinsics", "cam_to_ego", "camera_mask", "ego", "ego
 
 
 def sample_tensors(sample: Sample, prefix: str) -> dict[str, torch.Tensor]:
-    """One sample as named tensors: images as uint8 (they are k/255 exactly), flow only where it moves."""
+    """One sample as named tensors (images are uint8 already), the flow only where it moves."""
     batch = sample.batch
     tensors = {f"{prefix}.{name}": getattr(batch, name)[0] if name != "points" else batch.points
                for name in BATCH_FIELDS}
-    tensors[f"{prefix}.images"] = (batch.images[0] * 255).round().to(torch.uint8)
+    tensors[f"{prefix}.images"] = batch.images[0]
     tensors[f"{prefix}.labels"] = sample.labels
     moving = sample.flow.abs().sum(dim=-1).flatten().nonzero().flatten()
     tensors[f"{prefix}.flow_index"] = moving.to(torch.int32)
@@ -117,7 +117,7 @@ def sample_from_tensors(tensors: dict[str, torch.Tensor], prefix: str, qa: list[
     points = get("points")
     batch = SceneBatch(
         points=points, point_batch=torch.zeros(len(points), dtype=torch.long),
-        images=(get("images").float() / 255.0)[None],
+        images=get("images")[None],
         **{name: get(name)[None] for name in BATCH_FIELDS if name != "points"},
     )
     labels = get("labels")

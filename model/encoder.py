@@ -118,7 +118,8 @@ class CameraLiftSplat(nn.Module):
     def forward(self, batch: SceneBatch) -> torch.Tensor:
         b, m = batch.camera_mask.shape
         size, dtype = self.grid.size, self.depth_and_context.weight.dtype
-        images = batch.images.to(dtype).flatten(0, 1)  # (B·M, 3, H, W)
+        # To [0, 1] in float32 first, then the model's dtype: what the float32 images of older caches gave.
+        images = (batch.images.float() / 255.0).to(dtype).flatten(0, 1)  # (B·M, 3, H, W)
         features = self.depth_and_context(self.backbone((images - 0.45) / 0.25))  # (B·M, D + C, h, w)
         num_depths = self.depth_range[2]
         depth = features[:, :num_depths].softmax(dim=1)

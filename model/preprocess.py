@@ -26,7 +26,7 @@ class SceneBatch:
 
     points: torch.Tensor  # [P, 5] x, y, z, intensity, time_lag
     point_batch: torch.Tensor  # [P] long, scene index of each point
-    images: torch.Tensor  # [B, M, 3, H, W] float in [0, 1], M = most cameras in any scene
+    images: torch.Tensor  # [B, M, 3, H, W] uint8 RGB, M = most cameras in any scene (a quarter of float32's bytes)
     intrinsics: torch.Tensor  # [B, M, 3, 3], scaled to H, W
     cam_to_ego: torch.Tensor  # [B, M, 4, 4]
     camera_mask: torch.Tensor  # [B, M] bool
@@ -76,7 +76,7 @@ MAX_IMAGE_PIXELS = 40_000_000  # a camera frame: nuScenes' are 1600×900 (1.4 M)
 
 
 def decode_image(data: bytes, size: tuple[int, int], name: str) -> tuple[np.ndarray, float, float]:
-    """JPEG/PNG bytes → RGB float array [3, H, W] at ``size`` (H, W), plus the x and y scale factors."""
+    """JPEG/PNG bytes → RGB uint8 array [3, H, W] at ``size`` (H, W), plus the x and y scale factors."""
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -93,7 +93,7 @@ def decode_image(data: bytes, size: tuple[int, int], name: str) -> tuple[np.ndar
         raise WireError(name, f"cannot be decoded as an image ({exc})") from exc
     except Exception as exc:  # a damaged container surfaces as whatever the decoder raises (SyntaxError for PNG)
         raise WireError(name, f"cannot be decoded as an image ({type(exc).__name__})") from exc
-    array = np.asarray(resized, dtype=np.float32).transpose(2, 0, 1) / 255.0  # (3, H, W)
+    array = np.asarray(resized, dtype=np.uint8).transpose(2, 0, 1)  # (3, H, W)
     return array, size[1] / width, size[0] / height
 
 
@@ -114,7 +114,7 @@ def preprocess(scenes: list[Scene], config: DrivePIConfig) -> SceneBatch:
     grid_extent = config.occupancy_grid[0] * VOXEL_SIZE
     num_cameras = max([len(s.cameras) for s in scenes] + [1])
     batch = len(scenes)
-    images = np.zeros((batch, num_cameras, 3, height, width), dtype=np.float32)
+    images = np.zeros((batch, num_cameras, 3, height, width), dtype=np.uint8)
     intrinsics = np.tile(np.eye(3, dtype=np.float32), (batch, num_cameras, 1, 1))
     cam_to_ego = np.tile(np.eye(4, dtype=np.float32), (batch, num_cameras, 1, 1))
     camera_mask = np.zeros((batch, num_cameras), dtype=bool)
