@@ -37,6 +37,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--questions", type=int, default=12, help="QA pairs per scene and step")
     train.add_argument("--text-scenes", type=int, default=400, help="the text stage: scenes in its prefix cache")
     train.add_argument("--text-batch-size", type=int, default=4, help="the text stage: cached scenes per step")
+    train.add_argument("--plan-scenes", type=int, default=1200, help="the plan stage: scenes in its prefix cache")
+    train.add_argument("--plan-batch-size", type=int, default=16, help="the plan stage: cached scenes per step")
     train.add_argument("--checkpoint-every", type=int, default=25, help="steps between checkpoints")
     train.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     train.add_argument("--device", default="cpu", help="where to train: cpu, cuda, cuda:1 (fp32)")
@@ -154,7 +156,8 @@ def run_train(args: argparse.Namespace) -> None:
                              batch_size=args.batch_size, questions_per_scene=args.questions,
                              checkpoint_every=args.checkpoint_every, threads=args.threads, device=args.device,
                              loader_workers=args.loader_workers, text_scenes=args.text_scenes,
-                             text_batch_size=args.text_batch_size, data=args.data)
+                             text_batch_size=args.text_batch_size, plan_scenes=args.plan_scenes,
+                             plan_batch_size=args.plan_batch_size, data=args.data)
         trainer = Trainer(config)
     except ValueError as error:
         raise SystemExit(str(error)) from None

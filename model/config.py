@@ -37,11 +37,14 @@ _LLM_PRESETS: dict[str, dict[str, Any]] = {
 # The vision side grows with the backbone, but stays a BEV encoder we train ourselves.
 _VISION_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(bev_channels=64, camera_channels=48, image_size=[96, 176], use_bev_skip=True,
-                         use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16),
+                         use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
+                         use_spatial_plan=True),
     "qwen2.5-0.5b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
-                         use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16),
+                         use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
+                         use_spatial_plan=True),
     "qwen2.5-3b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
-                         use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16),
+                         use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
+                         use_spatial_plan=True),
 }
 
 PRESETS = tuple(_LLM_PRESETS)
@@ -107,6 +110,8 @@ class DrivePIConfig(PreTrainedConfig):
     # Rank of the low-rank adapter the LLM's projections get at text positions only (0: none); the prefix
     # runs without it, so a text stage leaves every dense output exactly as it was.
     text_adapter_rank: int = 0
+    # The planner's condition also reads a coarse 5×5 grid of the scene map (heads.SpatialCondition).
+    use_spatial_plan: bool = False
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50

@@ -44,7 +44,15 @@ from .grounding import (
     ZeroLinear,
     describe_surroundings,
 )
-from .heads import ActionDiffusionHead, DenseTargets, FlowHead, HeadInputs, OccupancyHead, in_ego_clearance
+from .heads import (
+    ActionDiffusionHead,
+    DenseTargets,
+    FlowHead,
+    HeadInputs,
+    OccupancyHead,
+    SpatialCondition,
+    in_ego_clearance,
+)
 from .layout import PromptLayout
 from .predict import Prediction, predict
 from .preprocess import EGO_FEATURES, NO_COMMAND, SceneBatch
@@ -215,7 +223,7 @@ class DrivePI(PreTrainedModel):
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
-        if isinstance(module, (BEVSkip, VoxelFeatureProjection, ZeroLinear)):
+        if isinstance(module, (BEVSkip, VoxelFeatureProjection, ZeroLinear, SpatialCondition)):
             init.zeros_(module.weight)
             if module.bias is not None:
                 init.zeros_(module.bias)

@@ -83,6 +83,7 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
     """The three tables as ``{"occupancy": {...}, "planning": {...}, "text": {...}}``."""
     model.eval()
     rays, voxels, planning, qa = RayIoUAccumulator(), VoxelIoUAccumulator(), PlanningAccumulator(), QAAccumulator()
+    by_manoeuvre = {"turn": PlanningAccumulator(), "straight": PlanningAccumulator()}
     params = SamplingParams(max_new_tokens=config.max_new_tokens)
     for done, (seed, scene, truth) in enumerate(held_out_scenes(config), 1):
         prefix = model.encode(preprocess([scene], model.config))
@@ -91,7 +92,9 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         flow = heads.flow[0].float().cpu().numpy()
         rays.update(labels, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
         voxels.update(labels, truth.labels)
-        planning.update(heads.trajectory[0, 0].float().cpu().numpy(), truth.trajectory, future_obstacles(truth))
+        plan, obstacles = heads.trajectory[0, 0].float().cpu().numpy(), future_obstacles(truth)
+        planning.update(plan, truth.trajectory, obstacles)
+        by_manoeuvre["straight" if truth.command == "straight" else "turn"].update(plan, truth.trajectory, obstacles)
         if config.text:
             qa_config = QAConfig(num_status=config.num_status, num_class=config.num_class)
             records = [r for r in generate_qa(truth, np.random.default_rng(seed), qa_config) if r["task"] in TEXT_TASKS]
@@ -111,7 +114,9 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
     report = {
         "occupancy": {k: occupancy[k] for k in ("RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore",
                                                  "mIoU", "IoU_geo")},
-        "planning": planning.compute(),
+        "planning": {**planning.compute(), **{f"{name}/{key}": value for name, accumulator in by_manoeuvre.items()
+                                              if accumulator.num_samples for key, value in accumulator.compute().items()
+                                              if key in ("L2_avg", "Collision_avg", "num_samples")}},
         "text": {},
         "scenes": {"num_scenes": float(config.num_scenes), "seed": float(config.seed)},
     }
@@ -163,6 +168,10 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
         "|---:|---:|---:|---:|---:|---:|---:|---:|",
         "| " + " | ".join([_cell(plan.get(k), 2) for k in ("L2@1s", "L2@2s", "L2@3s", "L2_avg")]
                          + [_cell(plan.get(k), 2) for k in ("Collision@1s", "Collision@2s", "Collision@3s", "Collision_avg")]) + " |",
+        "",
+        "Planning L2 avg by manoeuvre (the command): "
+        + "; ".join(f"{name} {_cell(plan.get(f'{name}/L2_avg'), 2)} m over {int(plan.get(f'{name}/num_samples', 0))} scenes"
+                    for name in ("turn", "straight")),
     ]
     if text:
         lines += [

@@ -57,11 +57,12 @@ class HeadInputs:
 
 @dataclass
 class DenseTargets:
-    """Ground truth of the dense tasks for B scenes."""
+    """Ground truth of the dense tasks for B scenes; a head whose target is None is not trained."""
 
-    labels: torch.Tensor  # long [B, X, Y, Z], free = 16
-    flow: torch.Tensor  # float [B, X, Y, Z, 2] m/s
-    steps: torch.Tensor  # float [B, 6, 2] per-step displacements
+    labels: torch.Tensor | None  # long [B, X, Y, Z], free = 16 (occupancy and flow)
+    flow: torch.Tensor | None  # float [B, X, Y, Z, 2] m/s
+    steps: torch.Tensor | None  # float [B, 6, 2] per-step displacements
+    draws: int = 1  # noise draws per scene for the action head's diffusion loss (its condition is computed once)
 
 
 class DenseHead(nn.Module):
@@ -143,6 +144,8 @@ class OccupancyHead(ColumnHead):
 
     def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
         """Focal + geo/sem scene-class affinity + Lovász terms (as "occ/focal", …), and their sum under "occ"."""
+        if targets.labels is None:
+            return {}
         terms = losses.occupancy_loss(self(inputs), targets.labels.long(), lovasz_max_voxels=200_000)
         return {name if name == "occ" else f"occ/{name}": value for name, value in terms.items()}
 
@@ -166,10 +169,16 @@ class FlowHead(ColumnHead):
 
     def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
         """L1 weighted 1.0 on dynamic and 0.01 on static occupied voxels (free ignored)."""
+        if targets.flow is None or targets.labels is None:
+            return {}
         return {"flow": losses.flow_loss(self(inputs), targets.flow, targets.labels.long())}
 
     def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
         return raw.float()  # free voxels are zeroed with the occupancy labels (DrivePI.dense_heads)
+
+
+class SpatialCondition(nn.Linear):
+    """Where things are, for the planner: a 5×5 grid of its pooled scene map → the condition (starts at zero)."""
 
 
 class ActionDiffusionHead(DenseHead):
@@ -188,6 +197,10 @@ class ActionDiffusionHead(DenseHead):
         self.truncate_step = config.diffusion_truncate_step
         self.pool = nn.Sequential(nn.Conv2d(c, c, 3, stride=2, padding=1), nn.SiLU(), nn.Conv2d(c, c, 3, stride=2, padding=1))
         self.scene = nn.Sequential(nn.Linear(2 * c, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+        # Mean and max over the map say what is there, not where: a turn's geometry (how far the junction
+        # is) needs the layout, so with ``use_spatial_plan`` a coarse grid of the map joins the condition.
+        self.layout = nn.Sequential(nn.AdaptiveAvgPool2d(5), nn.Flatten(), SpatialCondition(25 * c, hidden)) \
+            if config.use_spatial_plan else None
         self.ego = nn.Sequential(nn.Linear(EGO_FEATURES + 1, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
         self.command = nn.Embedding(NO_COMMAND + 1, hidden)
         self.time_proj = Timesteps(hidden, flip_sin_to_cos=True, downscale_freq_shift=0)
@@ -210,6 +223,8 @@ class ActionDiffusionHead(DenseHead):
     def condition(self, inputs: HeadInputs) -> torch.Tensor:
         pooled = self.pool(inputs.features)
         scene = self.scene(torch.cat([pooled.mean(dim=(2, 3)), pooled.amax(dim=(2, 3))], dim=1))  # (B, hidden)
+        if self.layout is not None:
+            scene = scene + self.layout(pooled)
         ego = inputs.ego.to(inputs.features.dtype)
         ego_in = torch.cat([ego * inputs.ego_mask[:, None], inputs.ego_mask[:, None].to(ego.dtype)], dim=1)
         return scene + self.ego(ego_in) + self.command(inputs.command)
@@ -244,11 +259,14 @@ class ActionDiffusionHead(DenseHead):
         return self.anchor(inputs.ego.to(features.dtype), inputs.ego_mask)[:, None] + residual
 
     def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
-        """L1 of the denoised trajectory at a random truncated noise level (target: per-step displacements)."""
+        """L1 of the denoised trajectory at random truncated noise levels (target: per-step displacements)."""
+        if targets.steps is None:
+            return {}
         clean = (targets.steps - self.anchor(inputs.ego.to(targets.steps.dtype), inputs.ego_mask)) / self.residual_scale
+        clean = clean.repeat_interleave(targets.draws, dim=0)
         timestep = torch.randint(0, self.truncate_step, (clean.shape[0],), device=clean.device)
         noisy = self.scheduler.add_noise(clean, torch.randn_like(clean), timestep)
-        predicted = self.denoise(noisy, timestep, self.condition(inputs))
+        predicted = self.denoise(noisy, timestep, self.condition(inputs).repeat_interleave(targets.draws, dim=0))
         return {"action": losses.action_loss(predicted * self.residual_scale, clean * self.residual_scale)}
 
     def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:

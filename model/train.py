@@ -52,10 +52,11 @@ from .preprocess import SceneBatch
 from .tokenizer import load_tokenizer
 from .world.dataengine import QAConfig
 
-STAGES = ("encoder", "align", "finetune", "text")
+STAGES = ("encoder", "align", "finetune", "plan", "text")
+CACHED_STAGES = frozenset({"plan", "text"})  # stages that train from the prefix cache, after the world stages
 ALL_TASKS = frozenset({"dense", "status", "class", "action", "trajectory", "caption"})
 STAGE_TASKS = {"encoder": frozenset({"dense"}), "align": frozenset({"caption"}), "finetune": ALL_TASKS,
-               "text": ALL_TASKS - {"dense"}}
+               "plan": frozenset({"dense"}), "text": ALL_TASKS - {"dense"}}
 
 
 @dataclass
@@ -68,7 +69,8 @@ class TrainConfig:
     seed: int = 0
     steps: dict[str, int] = field(default_factory=lambda: {"encoder": 300, "align": 30, "finetune": 470})
     batch_size: int = 2
-    lr: dict[str, float] = field(default_factory=lambda: {"encoder": 2e-3, "align": 1e-3, "finetune": 1e-3, "text": 1e-3})
+    lr: dict[str, float] = field(default_factory=lambda: {"encoder": 2e-3, "align": 1e-3, "finetune": 1e-3, "plan": 1e-3,
+                                                          "text": 1e-3})
     warmup_steps: int = 20
     weight_decay: float = 0.01
     grad_clip: float = 1.0
@@ -79,6 +81,10 @@ class TrainConfig:
     text_mix: dict[str, int] = field(default_factory=lambda: {"status": 6, "class": 6, "action": 2,
                                                               "trajectory": 1, "caption": 1})
     text_batch_size: int = 4
+    # The plan stage: the planner alone, from cached prefixes; half of each step's scenes are turns.
+    plan_scenes: int = 1200
+    plan_batch_size: int = 16
+    plan_draws: int = 8  # noise draws per scene and step
     checkpoint_every: int = 50
     threads: int = 1
     loader_workers: int = 1
@@ -285,12 +291,19 @@ class PrefixCache:
                 tensors[f"keys.{layer}"], tensors[f"values.{layer}"] = k, v
             partial = self.path(index).with_suffix(".partial")
             save_file({name: t.contiguous().cpu() for name, t in tensors.items()}, str(partial),
-                      metadata={"qa": json.dumps(sample.qa), "nearby": nearby})
+                      metadata={"qa": json.dumps(sample.qa), "nearby": nearby, "steps": json.dumps(sample.steps.tolist())})
             partial.rename(self.path(index))
             print(f"\rprefix cache: {done}/{len(missing)} scenes", end="", file=sys.stderr, flush=True)
         if missing:
             print(file=sys.stderr)
         processes.barrier()
+
+    def load_records(self, index: int) -> tuple[list[dict], list[list[float]]]:
+        """A scene's QA records (captions ending as its heads describe it) and its true per-step displacements."""
+        with safe_open(str(self.path(index)), framework="pt") as handle:
+            metadata = handle.metadata()
+        qa = [heads_caption(r, metadata["nearby"]) if r["task"] == "caption" else r for r in json.loads(metadata["qa"])]
+        return qa, json.loads(metadata["steps"])
 
     def load(self, index: int, device: torch.device) -> tuple[PrefixState, list[dict]]:
         """A scene's prefix state and its QA records; its caption records end as its heads describe it."""
@@ -410,6 +423,8 @@ def trainable_parameters(model: DrivePI, stage: str) -> list[torch.nn.Parameter]
         chosen = list(model.projector.parameters())
         if model.ego_embed is not None:
             chosen += list(model.ego_embed.parameters())
+    elif stage == "plan":  # the planner alone: occupancy and flow stay exactly what they were
+        chosen = list(model.heads["action"].parameters())
     elif stage == "text":  # the text side only: every dense output stays exactly what it was
         parts = [model.text_adapter, model.head_readout, model.answer_slot, model.grounding]
         chosen = [p for part in parts if part is not None for p in part.parameters()]
@@ -508,6 +523,10 @@ class Trainer:
             if stage == "text":
                 prefix, qa = samples
                 terms = text_stage_step(model, prefix, qa, config.text_mix, self.action_weights, rng, forward)
+            elif stage == "plan":
+                prefix, steps = samples
+                targets = DenseTargets(None, None, steps, draws=config.plan_draws)
+                terms = dict((forward or model)(prefix, targets=targets).losses)
             else:
                 terms = training_step(model, samples, STAGE_TASKS[stage], config.questions_per_scene, rng,
                                       forward=forward)
@@ -537,7 +556,7 @@ class Trainer:
     def _batches(self, start: int) -> Iterator[Any]:
         """Each step's input from ``start`` on: world scenes for the world stages, then cached prefixes."""
         config, processes = self.config, self.processes
-        world_steps = sum(n for name, n in config.stages if name != "text")
+        world_steps = sum(n for name, n in config.stages if name not in CACHED_STAGES)
         if start < world_steps:
             first = self.next_scene + processes.rank
             if config.data is None:
@@ -554,23 +573,43 @@ class Trainer:
             yield from (samples for _, samples in zip(range(start, world_steps), loader))
         if config.total_steps <= max(start, world_steps):
             return
-        if config.text_batch_size * processes.world_size > config.text_scenes:
-            raise ValueError(f"text_scenes: {config.text_scenes} cached scenes cannot fill {processes.world_size} "
-                             f"processes × {config.text_batch_size} distinct scenes a step")
+        stages = {name for name, _ in config.stages}
+        sizes = {"text": (config.text_scenes, config.text_batch_size), "plan": (config.plan_scenes, config.plan_batch_size)}
+        for name in stages & CACHED_STAGES:
+            scenes, batch = sizes[name]
+            if batch * processes.world_size > scenes:
+                raise ValueError(f"{name}_scenes: {scenes} cached scenes cannot fill {processes.world_size} "
+                                 f"processes × {batch} distinct scenes a step")
+        count = max(sizes[name][0] for name in stages & CACHED_STAGES)
         cache = PrefixCache(self.out_dir / "prefixes")
         with torch.no_grad():  # scenes of their own (seed + 1), so the heads' readouts are as on unseen scenes
-            cache.build(self.model, config.seed + 1, config.text_scenes, config.loader_workers, processes)
-        counts = np.zeros(len(prompts.ACTIONS))
-        scene_qa = [cache.load(index, torch.device("cpu"))[1] for index in range(config.text_scenes)]
-        for records in scene_qa:
-            counts[[prompts.parse_action(r["answer"]) for r in records if r["task"] == "action"]] += 1
-        self.action_weights = action_weights(counts)
+            cache.build(self.model, config.seed + 1, count, config.loader_workers, processes)
+        scene_qa, scene_steps = zip(*(cache.load_records(index) for index in range(count)))
+        if "text" in stages:
+            counts = np.zeros(len(prompts.ACTIONS))
+            for records in scene_qa[: config.text_scenes]:
+                counts[[prompts.parse_action(r["answer"]) for r in records if r["task"] == "action"]] += 1
+            self.action_weights = action_weights(counts)
+        turns = np.array([any(r["task"] == "action" and r["answer"] in prompts.ACTIONS[1:3] for r in records)
+                          for records in scene_qa[: config.plan_scenes]])
         for step in range(max(start, world_steps), config.total_steps):
-            batch = config.text_batch_size
-            picks = np.random.default_rng([config.seed, step, 1]).choice(
-                config.text_scenes, batch * processes.world_size, replace=False)[processes.rank * batch :][:batch]
-            states = [cache.load(int(index), self.model.device)[0] for index in picks]
-            yield PrefixState.concat(states), [scene_qa[int(index)] for index in picks]
+            stage = self.stage_at(step)[0]
+            rng = np.random.default_rng([config.seed, step, 1])
+            scenes, batch = sizes[stage]
+            if stage == "plan":  # half turns: the world is mostly straight driving, and turns are what is missed
+                half = batch * processes.world_size // 2
+                picks = np.concatenate([rng.choice(np.flatnonzero(turns), half, replace=half > turns.sum()),
+                                        rng.choice(np.flatnonzero(~turns), batch * processes.world_size - half,
+                                                   replace=False)])
+                picks = rng.permutation(picks)
+            else:
+                picks = rng.choice(scenes, batch * processes.world_size, replace=False)
+            picks = picks[processes.rank * batch :][:batch]
+            prefix = PrefixState.concat([cache.load(int(index), self.model.device)[0] for index in picks])
+            if stage == "plan":
+                yield prefix, torch.tensor([scene_steps[int(index)] for index in picks], device=self.model.device)
+            else:
+                yield prefix, [scene_qa[int(index)] for index in picks]
 
     def _forget_steps_after(self, step: int) -> None:
         """Drop log records past the checkpoint: a killed run logged steps it will now train again."""
@@ -655,7 +694,7 @@ def plot_losses(log_path: Path, out_path: Path) -> None:
         values = np.array([r.get(term, np.nan) for r in records], dtype=float)
         if np.isfinite(values).any():
             ax.plot(steps, _smooth(values), label=term)
-    for stage, colour in zip(STAGES, ("#eef", "#efe", "#fee", "#ffe")):
+    for stage, colour in zip(STAGES, ("#eef", "#efe", "#fee", "#eff", "#ffe")):
         at = steps[[r["stage"] == stage for r in records]]
         if len(at):
             ax.axvspan(at.min() - 1, at.max(), color=colour, zorder=0)

@@ -294,3 +294,27 @@ def test_each_process_draws_its_own_scenes(small_config):
         return [int(sample.qa[0]["scene"].split("_")[-1]) for _, sample in zip(range(3), stream)]
 
     assert indices(10, 2) == [10, 12, 14] and indices(11, 2) == [11, 13, 15]
+
+
+def test_the_plan_stage_trains_the_planner_alone_from_cached_prefixes(prefix_cache, small_checkpoint):
+    from drivepi.model.heads import DenseTargets
+
+    model = load_model(small_checkpoint).train()
+    optimizer = torch.optim.AdamW(trainable_parameters(model, "plan"), lr=1e-2)
+    state, _ = prefix_cache.load(0, torch.device("cpu"))
+    steps = torch.tensor([prefix_cache.load_records(0)[1]])
+    before = model.run_heads(state, seed=0)
+    history = []
+    for _ in range(4):
+        torch.manual_seed(0)  # the same noise levels each step: the loss then falls as the planner learns
+        terms = model(state, targets=DenseTargets(None, None, steps, draws=8)).losses
+        assert set(terms) == {"action"}
+        optimizer.zero_grad()
+        terms["action"].backward()
+        optimizer.step()
+        history.append(terms["action"].item())
+    assert has_grad(model.heads["action"]) and not has_grad(model.heads["occupancy"]) and not has_grad(model.llm)
+    assert model.heads["action"].layout[-1].weight.abs().sum() > 0  # the spatial condition learns from zero
+    after = model.run_heads(state, seed=0)
+    assert torch.equal(before.occupancy, after.occupancy) and not torch.equal(before.trajectory, after.trajectory)
+    assert history[-1] < history[0]
