@@ -20,6 +20,7 @@ A question is answered from what the model itself predicts for the thing asked a
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -233,13 +234,20 @@ class TextAdapter(nn.Module):
         super().__init__()
         rank = config.text_adapter_rank
         self.deltas = nn.ModuleDict()
-        self.on = False
+        # Per thread: the engine's background lane runs a prefix forward (adapter off) while its decode
+        # lane runs text forwards (on) on the same model.
+        self._switch = threading.local()
         for index, layer in enumerate(llm.layers):
             for name in self.projections:
                 linear = layer.get_submodule(name)
                 key = f"{index}_{name.replace('.', '_')}"
                 self.deltas[key] = LowRankDelta(linear.in_features, linear.out_features, rank)
                 linear.register_forward_hook(self._hook(key))
+
+    @property
+    def on(self) -> bool:
+        """Whether text forwards of the calling thread are running (the adapter applies)."""
+        return getattr(self._switch, "on", False)
 
     def _hook(self, key: str):
         def add_delta(module: nn.Module, args: tuple[torch.Tensor, ...], output: torch.Tensor) -> torch.Tensor:
@@ -248,11 +256,11 @@ class TextAdapter(nn.Module):
 
     @contextlib.contextmanager
     def active(self) -> Iterator[None]:
-        previous, self.on = self.on, True
+        previous, self._switch.on = self.on, True
         try:
             yield
         finally:
-            self.on = previous
+            self._switch.on = previous
 
 
 # ---------------------------------------------------------------------------------------------- writing

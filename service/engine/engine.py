@@ -1,8 +1,11 @@
-"""The engine: one worker thread owns the model; callers submit work and await futures or token streams.
+"""The engine: worker threads own the model; callers submit work and await futures or token streams.
 
-The loop is ``step()`` repeated: the scheduler picks a prefill batch, a heads batch and the sequences
-that join, the runner executes them, then one decode step runs for every running sequence. An
-exception inside a batch fails that batch's requests only; an exception in the loop itself marks the
+Two lanes, each a thread looping ``step(lane)``: the **decode** lane takes the sequences that join and
+runs one decode step for every running sequence; the **background** lane runs prefill and dense-heads
+batches beside it, so a scene upload or a trajectory never stops the running answers for the length
+of its forward (torch releases the GIL inside its ops; on CUDA the background lane has its own stream).
+With ``EngineConfig(background_lane=False)`` one thread does both, prefill and heads first. An
+exception inside a batch fails that batch's requests only; an exception in a loop itself marks the
 engine unhealthy (``/livez`` then says so, and the orchestrator restarts the process).
 
 Example::
@@ -17,12 +20,14 @@ Example::
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from drivepi.clients.wire import Scene
 from drivepi.model.drivepi import DrivePI, PrefixState
@@ -38,6 +43,7 @@ from .scene_cache import SceneCache, SceneEntry
 from .scheduler import EngineConfig, Scheduler
 
 log = logging.getLogger("drivepi.engine")
+LANES = ("decode", "background")
 
 
 @dataclass
@@ -79,30 +85,35 @@ class Engine:
         self.healthy = True
         self.fatal_error: BaseException | None = None
         self._inflight: dict[tuple[str, str], WorkItem] = {}  # shared prefill / dense heads work by key
-        self._taken: list[WorkItem] = []  # what this step took from the queues (failed too if the loop dies)
-        self._step_started: float | None = None  # monotonic start of the step in progress, for the watchdog
+        self.lanes: tuple[str | None, ...] = LANES if config.background_lane else (None,)
+        # What each lane's step took from the queues (failed too if a loop dies), and when its step began.
+        self._taken: dict[str | None, list[WorkItem]] = {lane: [] for lane in self.lanes}
+        self._step_started: dict[str | None, float | None] = dict.fromkeys(self.lanes)
         self._lock = threading.Lock()  # guards the scheduler's queues and _inflight
         self._wake = threading.Condition(self._lock)
         self._stopping = False
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
 
     # -------------------------------------------------------------------------------- lifecycle
 
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._loop, name="drivepi-engine", daemon=True)
-        self._thread.start()
+        self._threads = [threading.Thread(target=self._loop, args=(lane,), name=f"drivepi-engine-{lane or 'all'}",
+                                          daemon=True) for lane in self.lanes]
+        for thread in self._threads:
+            thread.start()
 
     @property
     def is_alive(self) -> bool:
-        return self.healthy and self._thread is not None and self._thread.is_alive()
+        return self.healthy and bool(self._threads) and all(thread.is_alive() for thread in self._threads)
 
     @property
     def stalled_for(self) -> float:
-        """Seconds the step in progress has run past ``stall_timeout_s`` (0 when none has)."""
-        started, limit = self._step_started, self.config.stall_timeout_s
-        if started is None or not limit:
+        """Seconds the longest step in progress has run past ``stall_timeout_s`` (0 when none has)."""
+        limit = self.config.stall_timeout_s
+        started = [t for t in self._step_started.values() if t is not None]
+        if not started or not limit:
             return 0.0
-        return max(0.0, time.monotonic() - started - limit)
+        return max(0.0, time.monotonic() - min(started) - limit)
 
     @property
     def is_draining(self) -> bool:
@@ -117,13 +128,13 @@ class Engine:
         """Stop admitting, let queued and running work finish (up to ``timeout``), then stop the worker."""
         with self._wake:
             self.scheduler.is_draining = True
-            self._wake.notify()
+            self._wake.notify_all()
         deadline = time.monotonic() + timeout
         while True:  # checked at least once, so a zero timeout still reports correctly
             with self._lock:
                 # What a step has taken out of the queues is in neither: a joiner between its queue and
                 # the batch would otherwise look idle, and the worker would stop under it.
-                busy = self.is_alive and (self.scheduler.has_work(len(self.batch)) or bool(self._taken))
+                busy = self.is_alive and (self.scheduler.has_work(len(self.batch)) or any(self._taken.values()))
             if not busy or time.monotonic() >= deadline:
                 break
             await asyncio.sleep(0.01)
@@ -133,9 +144,10 @@ class Engine:
     def stop(self) -> None:
         with self._wake:
             self._stopping = True
-            self._wake.notify()
-        if self._thread is not None:
-            self._thread.join(timeout=10)
+            self._wake.notify_all()
+        for thread in self._threads:
+            if thread is not threading.current_thread():
+                thread.join(timeout=10)
 
     # -------------------------------------------------------------------------------- public API
 
@@ -237,7 +249,7 @@ class Engine:
         except EngineError as exc:
             self.observer.on_rejection(exc.kind)
             raise
-        self._wake.notify()
+        self._wake.notify_all()
 
     def _forget(self, key: tuple[str, str]) -> None:
         with self._lock:
@@ -245,35 +257,49 @@ class Engine:
 
     # -------------------------------------------------------------------------------- worker
 
-    def _loop(self) -> None:
+    def _has_work(self, lane: str | None) -> bool:
+        scheduler = self.scheduler
+        background = bool(scheduler.prefill or scheduler.heads)
+        decode = bool(scheduler.waiting or len(self.batch))
+        return {"background": background, "decode": decode}.get(lane, background or decode)
+
+    def _loop(self, lane: str | None) -> None:
+        # The background lane queues its kernels on a stream of its own, beside the decode lane's.
+        stream = torch.cuda.Stream(self.model.device) if lane == "background" and self.model.device.type == "cuda" else None
         try:
-            while True:
-                with self._wake:
-                    while not self._stopping and not self.scheduler.has_work(len(self.batch)):
-                        self._wake.wait()
-                    if self._stopping:
-                        break
-                    due = self.scheduler.prefill_due_in(time.monotonic())
-                    only_waiting_prefill = (due is not None and due > 0 and not self.scheduler.heads
-                                            and not self.scheduler.waiting and not len(self.batch))
-                    if only_waiting_prefill:
-                        self._wake.wait(timeout=due)
-                self.step()
+            with torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext():
+                while True:
+                    with self._wake:
+                        while not self._stopping and not self._has_work(lane):
+                            self._wake.wait()
+                        if self._stopping:
+                            break
+                        due = self.scheduler.prefill_due_in(time.monotonic())
+                        only_waiting_prefill = (due is not None and due > 0 and not self.scheduler.heads
+                                                and (lane == "background" or not self._has_work("decode")))
+                        if only_waiting_prefill:
+                            self._wake.wait(timeout=due)
+                    self.step(lane)
         except BaseException as exc:  # noqa: BLE001 - the worker must report any death
             log.exception("engine worker died")
             self.fatal_error = exc
             self.healthy = False
+            with self._wake:
+                self._stopping = True  # the other lane stops too: a half-dead engine must be restarted
+                self._wake.notify_all()
             self._fail_everything(EngineError(f"the engine worker died: {exc}"))
 
-    def step(self) -> None:
-        """One scheduling round: prefill batch, heads batch, joiners, one decode step."""
-        now = self._step_started = time.monotonic()
+    def step(self, lane: str | None = None) -> None:
+        """One scheduling round of ``lane``: background — a prefill batch and a heads batch; decode — the
+        joiners and one decode step; None — all of it, in that order."""
+        now = self._step_started[lane] = time.monotonic()
+        background, decode = lane in (None, "background"), lane in (None, "decode")
         with self._lock:
-            prefills = self.scheduler.next_prefill(now)
-            heads = self.scheduler.next_heads(now)
-            joiners = self.scheduler.next_joiners(len(self.batch), now)
+            prefills = self.scheduler.next_prefill(now) if background else []
+            heads = self.scheduler.next_heads(now) if background else []
+            joiners = self.scheduler.next_joiners(len(self.batch), now) if decode else []
             dropped = self.scheduler.drain_dropped()
-            self._taken = [*prefills, *heads, *joiners]
+            self._taken[lane] = [*prefills, *heads, *joiners]
         for item, error in dropped:
             if isinstance(error, DeadlineExceeded):
                 self.observer.on_rejection(error.kind)
@@ -286,11 +312,11 @@ class Engine:
             self._run_heads(heads)
         for sequence in joiners:
             self._join(sequence)
-        if len(self.batch):
+        if decode and len(self.batch):
             self._decode_step()
         with self._lock:
-            self._taken = []
-        self._step_started = None
+            self._taken[lane] = []
+        self._step_started[lane] = None
 
     def _run_prefill(self, items: list[PrefillItem]) -> None:
         started = time.monotonic()
@@ -425,7 +451,7 @@ class Engine:
             self.scheduler.waiting.clear()
             # Taken by the step that died, or shared work whose item is out of every queue: fail them too,
             # or their callers wait until their deadline (an await on a prefix has none).
-            taken = [*self._taken, *self._inflight.values()]
+            taken = [*(item for items in self._taken.values() for item in items), *self._inflight.values()]
         for item in [*queued, *taken, *self.batch.sequences]:
             item.fail(error)
         self.batch.clear()

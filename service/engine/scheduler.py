@@ -32,6 +32,8 @@ class EngineConfig:
     step_token_budget: int = 512  # tokens per decode step: running sequences + joiners' questions
     cache_bytes: int = 1 << 30
     stall_timeout_s: float = 300.0  # a step running longer than this means a hung worker (0: never)
+    # Prefill and heads on a thread of their own beside the decode loop (engine.py), so they never stall it.
+    background_lane: bool = True
 
     def __post_init__(self) -> None:
         for name in ("max_batch_size", "max_running", "max_queue", "step_token_budget", "cache_bytes"):

@@ -207,7 +207,7 @@ def test_a_crashed_worker_turns_livez_and_readyz_to_503(app_runtime):
         async with asgi_client(app) as client:
             healthy = await probes(client)
 
-            def crash() -> None:
+            def crash(lane=None) -> None:
                 raise RuntimeError("scheduler bug")
 
             runtime.engine.step = crash  # the loop calls self.step(): the worker dies on its next round

@@ -283,7 +283,9 @@ def test_stress_with_random_cancels_leaves_the_engine_clean(
 
 def test_overload_is_refused_at_once_before_any_work(make_engine, engine_scenes, scene_builder, observer_class):
     observer = observer_class()
-    engine = make_engine(EngineConfig(max_queue=2, max_batch_size=1, max_batch_wait_ms=0, max_running=1), observer)
+    # One worker for everything, so holding its prefill holds the decode queue too.
+    engine = make_engine(EngineConfig(max_queue=2, max_batch_size=1, max_batch_wait_ms=0, max_running=1,
+                                      background_lane=False), observer)
     add_scenes(engine, engine_scenes)
     engine.add_scene("scene-extra", scene_builder(99))
     gate, entered = threading.Event(), threading.Event()
@@ -328,6 +330,37 @@ def test_overload_is_refused_at_once_before_any_work(make_engine, engine_scenes,
     assert observer.rejections == ["overloaded", "overloaded"]
     assert len(results) == 2
     assert engine.is_alive
+
+
+def test_answers_keep_streaming_while_a_prefill_and_heads_run_beside_them(make_engine, engine_scenes, reference_answer):
+    """The background lane: a held prefill (and the heads behind it) does not stop the running answers."""
+    engine = make_engine(EngineConfig(max_batch_size=1, max_batch_wait_ms=0))
+    add_scenes(engine, engine_scenes)
+    gate, entered = threading.Event(), threading.Event()
+    prefill = engine.runner.prefill
+
+    def held_prefill(items):
+        entered.set()
+        gate.wait(timeout=30)
+        return prefill(items)
+
+    params = SamplingParams(max_new_tokens=24, ignore_eos=True)
+
+    async def main():
+        await engine.prefix("scene-0")
+        engine.runner.prefill = held_prefill
+        try:
+            upload = asyncio.ensure_future(engine.trajectory("scene-1"))  # a new scene's prefill, then its plan
+            assert await asyncio.to_thread(entered.wait, 10)
+            answer = await engine.answer("scene-0", QUESTIONS[3], params)  # runs to its end meanwhile
+            assert not gate.is_set() and not upload.done()
+        finally:
+            gate.set()
+        return answer, await upload
+
+    answer, plan = run(main())
+    assert answer.token_ids == reference_answer("scene-0", QUESTIONS[3], params).token_ids
+    assert plan.shape == (1, 6, 2) and engine.is_alive
 
 
 def test_concurrent_requests_for_an_uncached_scene_prefill_once(make_engine, engine_scenes, observer_class):
@@ -416,13 +449,15 @@ def test_worker_death_marks_the_engine_unhealthy(make_engine, engine_scenes):
     engine = make_engine()
     add_scenes(engine, engine_scenes)
 
-    def broken_step() -> None:
+    def broken_step(lane=None) -> None:
         raise RuntimeError("scheduler bug")
 
     engine.step = broken_step  # the loop calls self.step(): the loop itself now fails
     with pytest.raises(EngineError, match="worker died: scheduler bug"):
         run(engine.prefix("scene-0"))
-    engine._thread.join(timeout=5)
+    for thread in engine._threads:  # both lanes stop: a half-dead engine is restarted whole
+        thread.join(timeout=5)
+    assert not any(thread.is_alive() for thread in engine._threads)
     assert not engine.is_alive and not engine.stats().healthy
     assert isinstance(engine.fatal_error, RuntimeError)
     with pytest.raises(EngineError, match="not running"):

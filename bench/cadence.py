@@ -1,0 +1,91 @@
+"""Benchmark: does decode keep its cadence while scenes are prefilled and planned beside it?
+
+    .venv/bin/python bench/cadence.py --streams 8 --tokens 64 --uploads 4 --rounds 3
+
+In process, tiny preset. Each round streams ``--streams`` answers on cached scenes (fixed length,
+``ignore_eos``) and records every inter-token gap, once on an otherwise idle engine and once while
+``--uploads`` new scenes are uploaded and their trajectories asked, for an engine with the background
+lane (prefill and heads on their own thread) and one without; rounds interleave the engines so load
+from elsewhere hits both alike. Prints median and p99 ITL per engine and condition, and the ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import time
+
+import numpy as np
+import torch
+
+from drivepi.model import load_default
+from drivepi.model.generation import SamplingParams
+from drivepi.model.world import generate_scene
+from drivepi.service.engine import Engine, EngineConfig
+
+QUESTION = "Predict the future 6-frame trajectory of the ego car in the last."
+
+
+async def gaps(engine: Engine, scene_ids: list[str], tokens: int, uploads: list[tuple[str, object]]) -> list[float]:
+    """Inter-token gaps (s) of the streams, with the uploads (if any) started as the streams run."""
+    params = SamplingParams(max_new_tokens=tokens, ignore_eos=True)
+    seen: list[float] = []
+
+    async def stream(scene_id: str) -> None:
+        last = None
+        async for _ in await engine.generate(scene_id, QUESTION, params):
+            now = time.perf_counter()
+            if last is not None:
+                seen.append(now - last)
+            last = now
+
+    async def upload(scene_id: str, scene) -> None:
+        await asyncio.sleep(0.05)
+        await asyncio.to_thread(engine.add_scene, scene_id, scene)
+        await engine.trajectory(scene_id)
+
+    await asyncio.gather(*(stream(s) for s in scene_ids), *(upload(s, scene) for s, scene in uploads))
+    return seen
+
+
+async def main(args: argparse.Namespace) -> None:
+    torch.set_num_threads(args.threads)
+    model = load_default()
+    cached = {f"cached-{i}": generate_scene(i)[0] for i in range(args.streams)}
+    fresh = [generate_scene(100 + i)[0] for i in range(args.uploads * args.rounds * 2)]
+    engines = {"background lane": Engine(model, EngineConfig()),
+               "one worker": Engine(model, EngineConfig(background_lane=False))}
+    for engine in engines.values():
+        engine.start()
+        for scene_id, scene in cached.items():
+            engine.add_scene(scene_id, scene)
+        await asyncio.gather(*(engine.prefix(s) for s in cached))
+        await gaps(engine, list(cached)[:1], 4, [])  # warm-up
+    samples: dict[tuple[str, str], list[float]] = {}
+    uploaded = 0
+    for round_index in range(args.rounds):
+        for name, engine in engines.items():
+            samples.setdefault((name, "idle"), []).extend(await gaps(engine, list(cached), args.tokens, []))
+            batch = [(f"fresh-{round_index}-{i}", fresh[uploaded + i]) for i in range(args.uploads)]
+            uploaded += args.uploads
+            samples.setdefault((name, "uploads"), []).extend(await gaps(engine, list(cached), args.tokens, batch))
+    for engine in engines.values():
+        await engine.drain()
+    print(f"tiny preset, {args.streams} streams × {args.tokens} tokens, {args.uploads} uploads + plans per "
+          f"round, {args.rounds} rounds, {args.threads} torch thread(s)\n")
+    print("| engine | ITL median, idle | p99, idle | median, uploads | p99, uploads | p99 uploads / idle |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name in engines:
+        idle, busy = (np.array(samples[name, c]) * 1000 for c in ("idle", "uploads"))
+        print(f"| {name} | {np.median(idle):.1f} ms | {np.percentile(idle, 99):.1f} ms | {np.median(busy):.1f} ms | "
+              f"{np.percentile(busy, 99):.1f} ms | {np.percentile(busy, 99) / np.percentile(idle, 99):.2f}× |")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--streams", type=int, default=8)
+    parser.add_argument("--tokens", type=int, default=64)
+    parser.add_argument("--uploads", type=int, default=4)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    asyncio.run(main(parser.parse_args()))
