@@ -208,6 +208,9 @@ class DrivePI(PreTrainedModel):
         self.grounding = PositionGrounding(config) if config.use_position_grounding else None
         self.head_readout = HeadReadout(config) if config.use_head_grounding else None
         self.answer_slot = AnswerSlot(config) if config.use_head_grounding else None
+        # The answer slot's embedding, projected, is added to every later token of the answer too, so a class
+        # name four tokens in still reads the heads directly (zero at first: checkpoints before it load unchanged).
+        self.answer_context = ZeroLinear(text.hidden_size, text.hidden_size) if config.use_head_grounding else None
         self.text_adapter = TextAdapter(config, self.llm) if config.text_adapter_rank else None
         # The paper's ablation: heads read h = Σ softmax(w)_i F_i over all hidden states, or the last one.
         self.layer_weights = nn.Parameter(torch.zeros(text.num_hidden_layers + 1)) if config.use_hidden_weighting else None
@@ -364,7 +367,12 @@ class DrivePI(PreTrainedModel):
         facts = self._facts(inputs, scenes, rows, cols, voxels, readout, answer_slots, noise)
         if self.answer_slot is not None:
             slots = torch.arange(len(input_ids), device=input_ids.device)
-            embeds = embeds.index_put((slots, answer_slots), embeds[slots, answer_slots] + self.answer_slot(facts))
+            slot = self.answer_slot(facts)  # (R, C_l)
+            embeds = embeds.index_put((slots, answer_slots), embeds[slots, answer_slots] + slot)
+            facts.context = self.answer_context(slot)
+            # Training rows carry their answer after the slot: every answer token gets the context.
+            after = torch.arange(input_ids.shape[1], device=input_ids.device)[None] > answer_slots[:, None]  # (R, L)
+            embeds = embeds + after[..., None].to(embeds.dtype) * facts.context[:, None]
         return embeds, facts
 
     @torch.no_grad()
@@ -396,10 +404,15 @@ class DrivePI(PreTrainedModel):
 
     def text_forward(self, input_ids: torch.Tensor, cache: DynamicCache, inputs: HeadInputs | None = None,
                      answer_slots: torch.Tensor | None = None, noise: torch.Tensor | None = None,
-                     attention_mask: torch.Tensor | None = None,
-                     position_ids: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
-        """Extend ``cache`` by text rows ``input_ids`` [R, L]: their last hidden states [R, L, C_l] and head facts."""
+                     attention_mask: torch.Tensor | None = None, position_ids: torch.Tensor | None = None,
+                     context: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
+        """Extend ``cache`` by text rows ``input_ids`` [R, L]: their last hidden states [R, L, C_l] and head facts.
+
+        ``context`` [R, C_l] is each row's answer context (``HeadFacts.context``), for decode steps.
+        """
         embeds, facts = self.text_embeddings(input_ids, inputs, answer_slots, noise)
+        if context is not None:
+            embeds = embeds + context[:, None].to(embeds.dtype)
         with self._text_positions():
             out = self.llm(inputs_embeds=embeds, cache=cache, use_cache=True, attention_mask=attention_mask,
                            position_ids=position_ids)
@@ -412,9 +425,13 @@ class DrivePI(PreTrainedModel):
         return logits
 
     def decode_tokens(self, input_ids: torch.Tensor, cache: DynamicCache, attention_mask: torch.Tensor | None = None,
-                      position_ids: torch.Tensor | None = None) -> torch.Tensor:
-        """A decode step: extend ``cache`` by ``input_ids`` [B, L]; next-token logits [B, V] of the last position."""
-        hidden, _ = self.text_forward(input_ids, cache, attention_mask=attention_mask, position_ids=position_ids)
+                      position_ids: torch.Tensor | None = None, context: torch.Tensor | None = None) -> torch.Tensor:
+        """A decode step: extend ``cache`` by ``input_ids`` [B, L]; next-token logits [B, V] of the last position.
+
+        ``context`` [B, C_l]: each row's answer context from its question (``start_answer``'s facts).
+        """
+        hidden, _ = self.text_forward(input_ids, cache, attention_mask=attention_mask, position_ids=position_ids,
+                                      context=context)
         return self.next_token_logits(hidden[:, -1])
 
     @torch.no_grad()

@@ -181,5 +181,5 @@ def generate(model: DrivePI, prefix: PrefixState, question: str, params: Samplin
             on_token(token, piece)
         if text.finish_reason is not None:
             break
-        logits = model.decode_tokens(torch.tensor([[token]], device=model.device), cache)[0]
+        logits = model.decode_tokens(torch.tensor([[token]], device=model.device), cache, context=facts.context)[0]
     return GenerationResult(text.text, text.token_ids, text.finish_reason, prefix.length + len(question_ids))

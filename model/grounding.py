@@ -103,6 +103,7 @@ class HeadFacts:
     ego: torch.Tensor  # [R, 5]
     ego_mask: torch.Tensor  # [R]
     command: torch.Tensor  # [R]
+    context: torch.Tensor | None = None  # [R, C_l]: added to every later answer token (DrivePI.answer_context)
 
     def row(self, index: int) -> RowFacts:
         """Plain Python values of one row, for the answer writer."""

@@ -9,6 +9,8 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
+
 from drivepi.model.drivepi import PrefixState
 from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
 from drivepi.model.grounding import AnswerWriter
@@ -121,6 +123,7 @@ class Sequence(WorkItem):
     sampler: TokenSampler | None = None
     text: SequenceText | None = None
     writer: AnswerWriter | None = None
+    context: torch.Tensor | None = None  # [C_l], the answer's context for its decode steps
     last_token: int = -1
     last_token_time: float = 0.0
 

@@ -74,7 +74,8 @@ class DecodeBatch:
         positions = self.mask.sum(dim=1, keepdim=True)  # (B, 1) true length = next position
         self.mask = torch.cat([self.mask, torch.ones(len(self), 1, dtype=torch.long, device=device)], dim=1)
         cache = DynamicCache(ddp_cache_data=list(zip(self.keys, self.values)))
-        logits = model.decode_tokens(tokens, cache, attention_mask=self.mask, position_ids=positions)
+        context = None if self.sequences[0].context is None else torch.stack([s.context for s in self.sequences])
+        logits = model.decode_tokens(tokens, cache, attention_mask=self.mask, position_ids=positions, context=context)
         self.keys = [layer.keys for layer in cache.layers]
         self.values = [layer.values for layer in cache.layers]
         return logits
@@ -118,10 +119,12 @@ class ModelRunner:
     @torch.inference_mode()
     def start(self, sequence: Sequence) -> tuple[DynamicCache, torch.Tensor, RowFacts]:
         """The question's forward over a copy of its scene's prefix KV: the cache, first-token logits [V] and
-        what the heads say about the question (for the numbers they write into the answer)."""
+        what the heads say about the question (for the numbers they write into the answer); the answer's
+        context goes on the sequence, for its decode steps."""
         cache = sequence.prefix.cache()
         logits, facts = self.model.start_answer(sequence.prefix, sequence.question_ids, cache,
                                                 plan_seed(sequence.params))
+        sequence.context = None if facts.context is None else facts.context[0]
         return cache, logits, facts.row(0)
 
     @torch.inference_mode()

@@ -226,8 +226,9 @@ NO_GRAD_EXPECTED: set[str] = {"grounding.probe.weight", "grounding.probe.bias"}
 
 def waits_for_its_zero_output(name: str) -> bool:
     """Parts added at zero (the head readouts' and the adapter's output layers): the layers before them get a
-    gradient only once the output layer has moved off zero, which one backward pass does not do."""
-    return (name.startswith(("head_readout.mlp.0.", "answer_slot.mlp.0."))
+    gradient only once the output layer has moved off zero, which one backward pass does not do; the answer
+    context reads the answer slot's (zero) output."""
+    return (name.startswith(("head_readout.mlp.0.", "answer_slot.mlp.0.", "answer_context."))
             or (name.startswith("text_adapter.") and ".down." in name))
 
 
