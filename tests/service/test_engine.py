@@ -113,6 +113,25 @@ def test_greedy_answers_under_continuous_batching_match_the_reference(
     assert max(sizes) <= 6
 
 
+def test_head_written_answers_through_the_engine_match_the_reference(make_engine, engine_scenes, reference_answer):
+    """Whole answers whose numbers the heads write (trajectory, class velocity, caption), batched together."""
+    engine = make_engine(EngineConfig(max_running=4))
+    add_scenes(engine, engine_scenes)
+    jobs = [
+        ("scene-0", QUESTIONS[3], SamplingParams(max_new_tokens=120)),
+        ("scene-1", QUESTIONS[3], SamplingParams(max_new_tokens=120, seed=4)),
+        ("scene-2", "What object is occupying position <OCC>(104, 98, 3)</OCC>? If there is an object, please "
+                    "provide its name and predict the velocity; otherwise, answer 'free'.", SamplingParams(max_new_tokens=40)),
+        ("scene-3", QUESTIONS[2], SamplingParams(max_new_tokens=320)),
+    ]
+
+    async def main():
+        return await asyncio.gather(*(engine.answer(*job) for job in jobs))
+
+    for (scene_id, question, params), result in zip(jobs, run(main(), timeout=180)):
+        assert result.token_ids == reference_answer(scene_id, question, params).token_ids, (scene_id, result.text)
+
+
 def test_seeded_sampling_is_reproducible_and_independent_of_the_batch(make_engine, engine_scenes, reference_answer):
     engine = make_engine(EngineConfig(max_running=8))
     add_scenes(engine, engine_scenes)
