@@ -20,6 +20,8 @@ A question is answered from what the model itself predicts for the thing asked a
 from __future__ import annotations
 
 import contextlib
+import functools
+import re
 import threading
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -40,7 +42,7 @@ from . import prompts
 from .config import DrivePIConfig
 from .preprocess import EGO_FEATURES, NO_COMMAND
 from .projector import VoxelFeatureProjection, sincos_embedding
-from .world.dataengine import describe_occupancy, format_contents
+from .world.dataengine import ACTION_PHRASES, LAYOUT_PHRASES, describe_occupancy, format_contents
 from .world.ego import COMMAND_LATERAL, STOP_ACTION, STOP_DISTANCE
 
 # Typical magnitudes of vx, vy (m/s), ax, ay (m/s²) and yaw rate (rad/s), so inputs are O(1).
@@ -305,8 +307,24 @@ def written_spans(answer: str) -> list[tuple[str, bool]]:
     return [piece for piece in pieces if piece[0]]
 
 
+# Where a caption must say one of a few phrases: the model still picks, but only among them (as vLLM's
+# guided "choice" decoding), so a tiny LM cannot blend "four-way intersection" and "T-junction".
+CHOICES = (
+    (re.compile(r"^The ego car is (?:driving at \d+\.\d m/s|standing still)$"),
+     tuple(f" {phrase}." for phrase in LAYOUT_PHRASES.values())),
+    (re.compile(r"\. It should$"), tuple(f" {phrase}." for phrase in ACTION_PHRASES)),
+)
+
+
+@functools.lru_cache(maxsize=4)
+def _token_texts(tokenizer: PreTrainedTokenizerBase) -> tuple[str, ...]:
+    """Every token's text on its own (for guided choices: which tokens keep an option open)."""
+    return tuple(tokenizer.decode([index]) for index in range(len(tokenizer)))
+
+
 class AnswerWriter:
-    """Writes the heads' numbers into one answer: after a cue, the next tokens are the heads', not sampled.
+    """Writes the heads' numbers into one answer: after a cue, the next tokens are the heads', not sampled;
+    at a caption's choice points the sampled token is kept to the allowed phrases.
 
     Example::
 
@@ -322,15 +340,37 @@ class AnswerWriter:
         self.tokenizer, self.facts, self.describe = tokenizer, facts, describe
         self.pending: deque[int] = deque()
         self.written: set[str] = set()
+        self.choice: tuple[str, tuple[str, ...]] | None = None  # (text so far in the choice, its options)
+        self.chosen: set[int] = set()
 
     def next(self, sampler: TokenSampler, logits: torch.Tensor) -> int:
-        """The next token: a pending written one, else the sampler's pick from ``logits``."""
-        return self.pending.popleft() if self.pending else sampler.sample(logits)
+        """The next token: a pending written one, else the sampler's pick from ``logits`` (within a choice's options)."""
+        if self.pending:
+            return self.pending.popleft()
+        if self.choice is not None:
+            so_far, options = self.choice
+            texts = _token_texts(self.tokenizer)
+            allowed = [i for i, piece in enumerate(texts)
+                       if piece and any(option.startswith(so_far + piece) for option in options)]
+            masked = torch.full_like(logits, float("-inf"))
+            masked[allowed] = logits[allowed]
+            return sampler.sample(masked)
+        return sampler.sample(logits)
 
     def observe(self, text: str) -> None:
-        """Look at the answer so far; queue the heads' numbers when it has just reached a cue."""
+        """Look at the answer so far; queue the heads' numbers when it has just reached a cue, follow a choice."""
         if self.pending:
             return
+        if self.choice is not None:
+            start = self._choice_start
+            so_far, options = text[start:], self.choice[1]
+            self.choice = None if so_far in options else (so_far, options)
+            return
+        for index, (pattern, options) in enumerate(CHOICES):
+            if index not in self.chosen and pattern.search(text):
+                self.chosen.add(index)
+                self.choice, self._choice_start = ("", options), len(text)
+                return
         cue = next((cue for cue, _ in WRITTEN if text.endswith(cue) and cue not in self.written), None)
         if cue is None or (cue == NEARBY_CUE and self.describe is None):
             return

@@ -151,3 +151,25 @@ def test_the_writer_states_the_ego_speed_and_the_heads_surroundings(model):
     parsed = parse_caption(text.text)
     assert described == [True] and parsed is not None
     assert parsed.ego_speed == 7.0 and parsed.objects[0].name == "pedestrian" and parsed.counts == {"pedestrian": 1}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_caption_says_one_of_its_layouts_and_actions_whatever_the_logits(model, seed):
+    """Guided choices: random logits (temperature 1) still give a valid layout phrase and action phrase."""
+    from drivepi.model.world.dataengine import ACTION_PHRASES, LAYOUT_PHRASES
+
+    params = SamplingParams(max_new_tokens=300, temperature=1.0, seed=seed)
+    text = SequenceText(model.tokenizer, params, model.layout.stop_ids)
+    writer = AnswerWriter(model.tokenizer, RowFacts([(1.0, 0.0)] * 6, None, None))
+    sampler, generator = TokenSampler(params), torch.Generator().manual_seed(seed)
+    feed(model, writer, text, "The ego car is standing still")
+    for piece in ("", " It should"):  # the layout choice opens at once; the action's after "It should"
+        feed(model, writer, text, piece)
+        assert writer.choice is not None
+        while writer.choice is not None:
+            token = writer.next(sampler, torch.randn(model.config.text_config.vocab_size, generator=generator))
+            text.add(token)
+            writer.observe(text.text)
+    layout = text.text.removeprefix("The ego car is standing still ").split(".")[0]
+    action = text.text.split("It should ", 1)[1].rstrip(".")
+    assert layout in LAYOUT_PHRASES.values() and action in ACTION_PHRASES, text.text

@@ -458,3 +458,39 @@ def test_next_request_after_everything(client, ready_scene):
     started = time.perf_counter()
     body = client.post(f"/v1/scenes/{ready_scene}/answer", json={"question": QUESTION, "max_new_tokens": 2}).json()
     assert body["usage"]["completion_tokens"] >= 1 and time.perf_counter() - started < 30
+
+
+# ------------------------------------------------------------------------------------------ grounded answers
+
+
+def test_answers_say_what_the_other_routes_of_the_same_scene_return(client):
+    """The text and the msgpack/JSON outputs of the same scene cannot disagree: the plan and the velocity are
+    written from the heads, and the status answer follows the occupancy route (the shipped model)."""
+    created = client.post("/v1/world/scenes", json={"seed": 1000})
+    assert created.status_code in (200, 201), created.text
+    sid = created.json()["scene_id"]
+    trajectory = "Predict the future 6-frame trajectory of the ego car in the last."
+    for seed in (None, 5):
+        body = {"question": trajectory, "max_new_tokens": 120, **({"seed": seed} if seed is not None else {})}
+        text = client.post(f"/v1/scenes/{sid}/answer", json=body).json()["text"]
+        plan = client.get(f"/v1/scenes/{sid}/trajectory", params={} if seed is None else {"seed": seed}).json()
+        steps = [(float(x), float(y)) for x, y in re.findall(r"\((-?\d+\.\d+), (-?\d+\.\d+)\)", text)]
+        assert len(steps) == 6, text
+        assert np.abs(np.cumsum(steps, axis=0) - np.asarray(plan["waypoints"])).max() <= 0.05, (text, plan)
+
+    occupancy = decode_occupancy(client.get(f"/v1/scenes/{sid}/occupancy", params={"encoding": "dense"}).content)
+    movable = np.argwhere(occupancy.labels < 8)
+    free = np.argwhere(occupancy.labels == FREE_LABEL)
+    for i, j, k in [*movable[:: max(1, len(movable) // 3)][:3], free[len(free) // 2]]:
+        position = f"<OCC>({i}, {j}, {k})</OCC>"
+        status = client.post(f"/v1/scenes/{sid}/answer",
+                             json={"question": f"Is the position {position} occupied?"}).json()["text"]
+        assert status == ("No." if occupancy.labels[i, j, k] == FREE_LABEL else "Yes."), (position, status)
+        label = occupancy.labels[i, j, k]
+        if label != FREE_LABEL:
+            question = (f"What object is occupying position {position}? If there is an object, please provide its "
+                        "name and predict the velocity; otherwise, answer 'free'.")
+            answer = client.post(f"/v1/scenes/{sid}/answer", json={"question": question, "max_new_tokens": 40}).json()
+            velocity = re.search(r"\{vx: (-?\d+\.\d+), vy: (-?\d+\.\d+)\}", answer["text"])
+            assert velocity is not None, answer
+            np.testing.assert_allclose([float(v) for v in velocity.groups()], occupancy.flow[i, j, k], atol=0.011)
