@@ -81,6 +81,7 @@ class TrainConfig:
     text_mix: dict[str, int] = field(default_factory=lambda: {"status": 6, "class": 6, "action": 2,
                                                               "trajectory": 1, "caption": 1})
     text_batch_size: int = 4
+    consistency_weight: float = 1.0  # weight of the heads' answer rows against the truth's (text-vs-head term)
     # The plan stage: the planner alone, from cached prefixes; half of each step's scenes are turns.
     plan_scenes: int = 1200
     plan_batch_size: int = 16
@@ -337,13 +338,13 @@ def action_weights(counts: np.ndarray) -> np.ndarray:
 
 
 def text_stage_rows(model: DrivePI, prefix: PrefixState, qa: list[list[dict]], mix: dict[str, int],
-                    weights: np.ndarray, noise: torch.Tensor,
-                    rng: np.random.Generator) -> tuple[list[TextRow], list[TextRow]]:
+                    weights: np.ndarray, noise: torch.Tensor, rng: np.random.Generator,
+                    consistency: float = 1.0) -> tuple[list[TextRow], list[TextRow]]:
     """Short and long rows for B cached scenes: the data engine's answers, and the heads' own where they differ.
 
     The head rows are the text-vs-head consistency term: trained on the truth alone, the text would learn
     where the heads tend to be wrong and contradict the occupancy route; with both, its greedy answer
-    follows the heads (each disagreement counts 1 for the heads' answer against at most 1 for another).
+    follows the heads (each disagreement counts ``consistency`` for the heads' answer against 1 for the truth).
     Trajectory answers are the plan's own (the writer puts the plan's numbers there at inference), and
     a class answer's velocity is the flow head's, for the same reason.
     """
@@ -380,7 +381,7 @@ def text_stage_rows(model: DrivePI, prefix: PrefixState, qa: list[list[dict]], m
             truth, head = prompts.parse_action(record["answer"]), implied[scene]
             rows = [TextRow(question, record["answer"], float(weights[truth]))]
             if head != truth:
-                rows.append(TextRow(question, prompts.format_action(head), float(weights[head])))
+                rows.append(TextRow(question, prompts.format_action(head), float(weights[head]) * consistency))
         else:
             n = at[id(record)]
             label, flow = int(readout.label[n]), tuple(float(v) for v in readout.flow[n].tolist())
@@ -389,7 +390,8 @@ def text_stage_rows(model: DrivePI, prefix: PrefixState, qa: list[list[dict]], m
             else:
                 truth_label = prompts.parse_class(record["answer"]).label
                 truth_text, head_text = prompts.format_class(truth_label, *flow), prompts.format_class(label, *flow)
-            rows = [TextRow(question, truth_text)] + ([TextRow(question, head_text)] if head_text != truth_text else [])
+            rows = [TextRow(question, truth_text)] + ([TextRow(question, head_text, consistency)]
+                                                      if head_text != truth_text else [])
         short[scene] += rows
     # Every scene needs as many rows as the others (row layout scene by scene): repeat some of its own.
     def even(groups: list[list[TextRow]]) -> list[TextRow]:
@@ -401,10 +403,11 @@ def text_stage_rows(model: DrivePI, prefix: PrefixState, qa: list[list[dict]], m
 
 def text_stage_step(model: DrivePI, prefix: PrefixState, qa: list[list[dict]], mix: dict[str, int],
                     weights: np.ndarray, rng: np.random.Generator,
-                    forward: Callable[..., DrivePIOutput] | None = None) -> dict[str, torch.Tensor]:
+                    forward: Callable[..., DrivePIOutput] | None = None, consistency: float = 1.0) -> dict[str, torch.Tensor]:
     """Loss terms of one text-stage batch of cached scenes: one forward, a row group per answer length."""
     noise = torch.randn(prefix.batch_size, 1, NUM_WAYPOINTS, 2, device=model.device)
-    groups = [encode_rows(model, rows) for rows in text_stage_rows(model, prefix, qa, mix, weights, noise, rng) if rows]
+    groups = [encode_rows(model, rows)
+              for rows in text_stage_rows(model, prefix, qa, mix, weights, noise, rng, consistency) if rows]
     groups = [[t.to(model.device) for t in group] for group in groups]
     output = (forward or model)(prefix, [ids for ids, *_ in groups], [slots for _, _, slots, _ in groups], noise=noise)
     total_rows = sum(len(ids) for ids, *_ in groups)
@@ -522,7 +525,8 @@ class Trainer:
             started = time.perf_counter()
             if stage == "text":
                 prefix, qa = samples
-                terms = text_stage_step(model, prefix, qa, config.text_mix, self.action_weights, rng, forward)
+                terms = text_stage_step(model, prefix, qa, config.text_mix, self.action_weights, rng, forward,
+                                        config.consistency_weight)
             elif stage == "plan":
                 prefix, steps = samples
                 targets = DenseTargets(None, None, steps, draws=config.plan_draws)

@@ -300,7 +300,7 @@ def test_the_plan_stage_trains_the_planner_alone_from_cached_prefixes(prefix_cac
     from drivepi.model.heads import DenseTargets
 
     model = load_model(small_checkpoint).train()
-    optimizer = torch.optim.AdamW(trainable_parameters(model, "plan"), lr=1e-2)
+    optimizer = torch.optim.AdamW(trainable_parameters(model, "plan"), lr=1e-3)
     state, _ = prefix_cache.load(0, torch.device("cpu"))
     steps = torch.tensor([prefix_cache.load_records(0)[1]])
     before = model.run_heads(state, seed=0)
