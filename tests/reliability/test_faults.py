@@ -155,10 +155,12 @@ def test_a_dead_worker_fails_everything_in_flight_at_once(make_engine):
         return await asyncio.wait_for(asyncio.gather(*work, return_exceptions=True), timeout=30)
 
     occupancy, trajectory, prefix, answer = run(main())
-    for failed in (occupancy, trajectory, answer):
+    for failed in (occupancy, trajectory):
         assert isinstance(failed, EngineError) and "worker died" in str(failed), failed
-    # The prefill ran in the same step, before the heads: it may have finished. It did not hang.
+    # The prefill ran in the same step, before the heads, and the answer in the decode lane beside them:
+    # either may have finished first. Neither hung.
     assert isinstance(prefix, EngineError) or prefix.length > 0
+    assert (isinstance(answer, EngineError) and "worker died" in str(answer)) or answer.finish_reason, answer
     assert not engine.is_alive
     with pytest.raises(EngineError, match="not running"):
         run(engine.prefix(later))
