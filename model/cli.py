@@ -64,6 +64,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--scenes", type=int, default=50, help="number of held-out scenes")
     evaluate.add_argument("--seed", type=int, default=1000, help="world seed of the held-out scenes (training uses 0)")
     evaluate.add_argument("--no-text", action="store_true", help="skip the QA answers (dense heads and planning only)")
+    evaluate.add_argument("--frame", default=None, metavar="FRAME",
+                          help="instead: a real frame (nuScenes frame.json or its folder); print the LiDAR consistency")
     evaluate.add_argument("--json", default=None, metavar="PATH", help="also write the full report as JSON ('-': stdout)")
     evaluate.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     evaluate.add_argument("--device", default="cpu", help="where to run the model: cpu, cuda, …")
@@ -184,6 +186,23 @@ def run_dataset(args: argparse.Namespace) -> None:
     print(f"wrote {args.scenes} scenes to {out}")
 
 
+def run_frame_check(model, frame: str) -> None:
+    """The label-free LiDAR consistency of the model's occupancy on a real frame (nuScenes frame.json layout)."""
+    from drivepi.clients.nuscenes import scene_from_frame
+
+    from .metrics.consistency import lidar_consistency
+
+    try:
+        scene = scene_from_frame(frame)
+    except (OSError, ValueError) as error:
+        raise SystemExit(f"--frame: {error}") from None
+    if scene.lidar_points is None or not len(scene.lidar_points):
+        raise SystemExit("--frame: the frame has no LiDAR points to check the occupancy against")
+    figures = lidar_consistency(model.predict([scene])[0].occupancy, scene.lidar_points)
+    print(f"{frame}: LiDAR recall {figures['recall']:.1f} % of {int(figures['returns'])} returns above 0.3 m; "
+          f"violation {figures['violation']:.1f} % of {int(figures['occupied_voxels'])} predicted occupied voxels")
+
+
 def run_eval(args: argparse.Namespace) -> None:
     import torch
 
@@ -191,6 +210,9 @@ def run_eval(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(args.threads)
     model = load_for_command(args.model, args.device)
+    if args.frame is not None:
+        run_frame_check(model, args.frame)
+        return
     report = evaluate(model, EvalConfig(num_scenes=args.scenes, seed=args.seed, text=not args.no_text), progress=True)
     if args.json == "-":
         print(json.dumps(report, indent=2))

@@ -34,6 +34,7 @@ from .drivepi import DrivePI, PrefixState
 from .generation import SamplingParams
 from .grounding import RowFacts, head_answer_text, plan_action
 from .metrics import PlanningAccumulator, QAAccumulator, bev_obstacles_from_boxes
+from .metrics.consistency import lidar_consistency
 from .metrics.ray import RayIoUAccumulator
 from .metrics.voxel import VoxelIoUAccumulator
 from .preprocess import preprocess
@@ -84,6 +85,7 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
     model.eval()
     rays, voxels, planning, qa = RayIoUAccumulator(), VoxelIoUAccumulator(), PlanningAccumulator(), QAAccumulator()
     by_manoeuvre = {"turn": PlanningAccumulator(), "straight": PlanningAccumulator()}
+    consistency: list[dict[str, float]] = []
     params = SamplingParams(max_new_tokens=config.max_new_tokens)
     for done, (seed, scene, truth) in enumerate(held_out_scenes(config), 1):
         prefix = model.encode(preprocess([scene], model.config))
@@ -92,6 +94,7 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         flow = heads.flow[0].float().cpu().numpy()
         rays.update(labels, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
         voxels.update(labels, truth.labels)
+        consistency.append(lidar_consistency(labels, scene.lidar_points, tuple(truth.lidar_origins[0])))
         plan, obstacles = heads.trajectory[0, 0].float().cpu().numpy(), future_obstacles(truth)
         planning.update(plan, truth.trajectory, obstacles)
         by_manoeuvre["straight" if truth.command == "straight" else "turn"].update(plan, truth.trajectory, obstacles)
@@ -112,8 +115,9 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         print(file=sys.stderr)
     occupancy = {**rays.compute(), **voxels.compute()}
     report = {
-        "occupancy": {k: occupancy[k] for k in ("RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore",
-                                                 "mIoU", "IoU_geo")},
+        "occupancy": {**{k: occupancy[k] for k in ("RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore",
+                                                    "mIoU", "IoU_geo")},
+                      **{f"lidar_{k}": float(np.mean([c[k] for c in consistency])) for k in ("recall", "violation")}},
         "planning": {**planning.compute(), **{f"{name}/{key}": value for name, accumulator in by_manoeuvre.items()
                                               if accumulator.num_samples for key, value in accumulator.compute().items()
                                               if key in ("L2_avg", "Collision_avg", "num_samples")}},
@@ -163,6 +167,9 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
         "|---:|---:|---:|---:|---:|---:|---:|---:|",
         "| " + " | ".join([_cell(occ["RayIoU"]), _cell(occ["RayIoU@1"]), _cell(occ["RayIoU@2"]), _cell(occ["RayIoU@4"]),
                           _cell(occ["mAVE"], 3), _cell(occ["OccScore"]), _cell(occ["mIoU"]), _cell(occ["IoU_geo"])]) + " |",
+        "",
+        f"LiDAR consistency (label-free, as for real frames): recall {_cell(occ.get('lidar_recall'))} %, "
+        f"violation {_cell(occ.get('lidar_violation'))} %",
         "",
         "| L2@1s | L2@2s | L2@3s | L2 avg | Col@1s | Col@2s | Col@3s | Col avg |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|",

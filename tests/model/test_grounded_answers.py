@@ -60,3 +60,17 @@ def test_drivepi_eval_meets_the_grounded_answer_targets(model):
     assert text["agreement/status"] >= 95.0 and text["agreement/action"] >= 80.0, text
     assert text["trajectory/parsed"] == 100.0 and text["agreement/trajectory"] == 100.0
     assert text["caption/parsed"] >= 95.0 and text["class_occupied_accuracy"] >= 75.0
+
+
+def test_eval_checks_a_real_frame_against_its_own_lidar(model, capsys):
+    from support import NUSCENES_SAMPLE
+
+    from drivepi.model.cli import run_frame_check
+
+    run_frame_check(model, str(NUSCENES_SAMPLE / "frame.json"))
+    line = capsys.readouterr().out
+    recall = float(line.split("LiDAR recall ")[1].split(" %")[0])
+    violation = float(line.split("violation ")[1].split(" %")[0])
+    assert 50.0 < recall <= 100.0 and 0.0 <= violation < 20.0, line
+    with pytest.raises(SystemExit, match="--frame"):
+        run_frame_check(model, str(NUSCENES_SAMPLE / "no-such-frame.json"))

@@ -355,3 +355,19 @@ def test_text_vs_head_agreement() -> None:
     far = plan.replace("(1.00, 0.00), (1.00, 0.00)]", "(1.05, 0.00), (1.05, 0.00)]")
     assert agreement("trajectory", [plan, near, far, "Go straight."], [plan] * 4) == 50.0
     assert agreement("action", ["Turn left.", "Stop."], ["Turn left.", "Go straight."]) == 50.0
+
+
+def test_lidar_consistency_is_perfect_on_the_truth_and_sees_what_is_missing() -> None:
+    from drivepi.model.metrics.consistency import lidar_consistency
+    from drivepi.model.world import generate_scene
+
+    scene, truth = generate_scene(5)
+    origin = tuple(truth.lidar_origins[0])
+    exact = lidar_consistency(truth.labels, scene.lidar_points, origin)
+    assert exact["recall"] == 100.0 and exact["violation"] == 0.0 and exact["returns"] > 1000
+    empty = lidar_consistency(np.full_like(truth.labels, FREE_LABEL), scene.lidar_points, origin)
+    assert empty["recall"] == 0.0
+    invented = truth.labels.copy()
+    invented[95:105, 60:70, 4:8] = 0  # a car where the LiDAR looked through free space
+    figures = lidar_consistency(invented, scene.lidar_points, origin)
+    assert figures["recall"] == 100.0 and figures["violation"] > 0.0
