@@ -17,6 +17,7 @@ Example::
 
 from __future__ import annotations
 
+import itertools
 import json
 import sys
 import time
@@ -57,6 +58,14 @@ def world_sample(config: DrivePIConfig, seed: int, index: int, qa: QAConfig) -> 
                   torch.tensor(trajectory_steps(truth.trajectory)), records)
 
 
+def process_indices(start: int, stride: int) -> Iterator[int]:
+    """Scene indices ``start, start+stride, …`` as this loader worker's share (each worker every W-th of them)."""
+    info = get_worker_info()
+    workers, worker = (info.num_workers, info.id) if info is not None else (1, 0)
+    torch.set_num_threads(1)
+    return itertools.count(start + worker * stride, workers * stride)
+
+
 class WorldStream(IterableDataset):
     """Scenes ``start, start+stride, start+2·stride, …`` of the world seeded by ``seed``.
 
@@ -68,13 +77,7 @@ class WorldStream(IterableDataset):
         self.config, self.seed, self.start, self.qa, self.stride = config, seed, start, qa, stride
 
     def __iter__(self) -> Iterator[Sample]:
-        info = get_worker_info()
-        workers, worker = (info.num_workers, info.id) if info is not None else (1, 0)
-        torch.set_num_threads(1)
-        index = self.start + worker * self.stride
-        while True:
-            yield world_sample(self.config, self.seed, index, self.qa)
-            index += workers * self.stride
+        return (world_sample(self.config, self.seed, index, self.qa) for index in process_indices(self.start, self.stride))
 
 
 class SceneIndices(Dataset):
@@ -185,13 +188,7 @@ class ShardStream(IterableDataset):
         return self.info["num_scenes"]
 
     def __iter__(self) -> Iterator[Sample]:
-        info = get_worker_info()
-        workers, worker = (info.num_workers, info.id) if info is not None else (1, 0)
-        torch.set_num_threads(1)
-        index = self.start + worker * self.stride
-        while True:
-            yield self.sample(index % len(self))
-            index += workers * self.stride
+        return (self.sample(index % len(self)) for index in process_indices(self.start, self.stride))
 
     def sample(self, index: int) -> Sample:
         shard = index // self.info["shard_size"]
