@@ -306,16 +306,13 @@ class PrefixCache:
         qa = [heads_caption(r, metadata["nearby"]) if r["task"] == "caption" else r for r in json.loads(metadata["qa"])]
         return qa, json.loads(metadata["steps"])
 
-    def load(self, index: int, device: torch.device) -> tuple[PrefixState, list[dict]]:
-        """A scene's prefix state and its QA records; its caption records end as its heads describe it."""
+    def load(self, index: int, device: torch.device) -> PrefixState:
+        """A scene's prefix state (its records: :meth:`load_records`, read once per run, not every step)."""
         with safe_open(str(self.path(index)), framework="pt") as handle:
-            metadata = handle.metadata()
-            qa = [heads_caption(r, metadata["nearby"]) if r["task"] == "caption" else r for r in json.loads(metadata["qa"])]
             t = {name: handle.get_tensor(name).to(device) for name in handle.keys()}
         layers = range(sum(name.startswith("keys.") for name in t))
-        state = PrefixState([t[f"keys.{i}"] for i in layers], [t[f"values.{i}"] for i in layers], t["vision_hidden"],
-                            t["ego"], t["ego_mask"], t["command"], t.get("bev"))
-        return state, qa
+        return PrefixState([t[f"keys.{i}"] for i in layers], [t[f"values.{i}"] for i in layers], t["vision_hidden"],
+                           t["ego"], t["ego_mask"], t["command"], t.get("bev"))
 
 
 def heads_caption(record: dict, nearby: str) -> dict:
@@ -609,7 +606,7 @@ class Trainer:
             else:
                 picks = rng.choice(scenes, batch * processes.world_size, replace=False)
             picks = picks[processes.rank * batch :][:batch]
-            prefix = PrefixState.concat([cache.load(int(index), self.model.device)[0] for index in picks])
+            prefix = PrefixState.concat([cache.load(int(index), self.model.device) for index in picks])
             if stage == "plan":
                 yield prefix, torch.tensor([scene_steps[int(index)] for index in picks], device=self.model.device)
             else:

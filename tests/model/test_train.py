@@ -107,7 +107,7 @@ def prefix_cache(tmp_path_factory, small_checkpoint) -> PrefixCache:
 def test_the_prefix_cache_holds_what_encode_gives(prefix_cache, small_checkpoint):
     model = load_model(small_checkpoint)
     assert len(prefix_cache) == 2
-    state, qa = prefix_cache.load(1, torch.device("cpu"))
+    state, (qa, _) = prefix_cache.load(1, torch.device("cpu")), prefix_cache.load_records(1)
     sample = list(zip(range(2), WorldStream(model.config, seed=1, start=0, qa=QAConfig(num_status=32, num_class=32))))[1][1]
     assert [r for r in qa if r["task"] != "caption"] == [r for r in sample.qa if r["task"] != "caption"]
     assert sum(r["task"] == "status" for r in qa) == 32
@@ -127,7 +127,7 @@ def test_the_prefix_cache_holds_what_encode_gives(prefix_cache, small_checkpoint
 def test_the_text_stage_trains_the_text_side_alone_and_leaves_every_dense_output(prefix_cache, small_checkpoint):
     model = load_model(small_checkpoint).train()
     chosen = {id(p) for p in trainable_parameters(model, "text")}
-    state, qa = prefix_cache.load(0, torch.device("cpu"))
+    state, (qa, _) = prefix_cache.load(0, torch.device("cpu")), prefix_cache.load_records(0)
     before = model.run_heads(state, seed=0)
     optimizer = torch.optim.AdamW([p for p in model.parameters() if id(p) in chosen], lr=1e-2)
     for step in range(3):
@@ -301,7 +301,7 @@ def test_the_plan_stage_trains_the_planner_alone_from_cached_prefixes(prefix_cac
 
     model = load_model(small_checkpoint).train()
     optimizer = torch.optim.AdamW(trainable_parameters(model, "plan"), lr=1e-3)
-    state, _ = prefix_cache.load(0, torch.device("cpu"))
+    state = prefix_cache.load(0, torch.device("cpu"))
     steps = torch.tensor([prefix_cache.load_records(0)[1]])
     before = model.run_heads(state, seed=0)
     history = []
