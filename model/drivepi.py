@@ -364,7 +364,7 @@ class DrivePI(PreTrainedModel):
             embeds = embeds.index_put((rows, cols), embeds[rows, cols] + added)
         if answer_slots is None or inputs is None:
             return embeds, None
-        facts = self._facts(inputs, scenes, rows, cols, voxels, readout, answer_slots, noise)
+        facts = self._facts(inputs, scenes, rows, cols, readout, answer_slots, noise)
         if self.answer_slot is not None:
             slots = torch.arange(len(input_ids), device=input_ids.device)
             slot = self.answer_slot(facts)  # (R, C_l)
@@ -377,8 +377,7 @@ class DrivePI(PreTrainedModel):
 
     @torch.no_grad()
     def _facts(self, inputs: HeadInputs, scenes: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
-               voxels: torch.Tensor, readout: VoxelReadout | None, answer_slots: torch.Tensor,
-               noise: torch.Tensor | None) -> HeadFacts:
+               readout: VoxelReadout | None, answer_slots: torch.Tensor, noise: torch.Tensor | None) -> HeadFacts:
         """Each row's plan, and the heads at the question's last written position (before its answer slot)."""
         count, device = len(answer_slots), answer_slots.device
         last = torch.full((count,), -1, dtype=torch.long, device=device)
@@ -390,13 +389,12 @@ class DrivePI(PreTrainedModel):
         probs = torch.zeros(count, classes, device=device)
         label = torch.full((count,), FREE_LABEL, dtype=torch.long, device=device)
         flow = torch.zeros(count, 2, device=device)
-        voxel = torch.full((count, 3), -1, dtype=torch.long, device=device)
         if readout is not None and bool(has.any()):
             picked = last[has]
-            probs[has], label[has], flow[has], voxel[has] = readout.probs[picked], readout.label[picked], readout.flow[picked], voxels[picked]
+            probs[has], label[has], flow[has] = readout.probs[picked], readout.label[picked], readout.flow[picked]
         action = self.heads["action"]
         steps = action(inputs, 1, noise=noise)[:, 0].float()  # (S, 6, 2)
-        return HeadFacts(plan=steps[scenes], voxel=voxel, has_voxel=has, readout=VoxelReadout(probs, label, flow),
+        return HeadFacts(plan=steps[scenes], has_voxel=has, readout=VoxelReadout(probs, label, flow),
                          ego=inputs.ego[scenes], ego_mask=inputs.ego_mask[scenes], command=inputs.command[scenes])
 
     def _text_positions(self) -> contextlib.AbstractContextManager:

@@ -94,12 +94,11 @@ class HeadFacts:
     """What the heads say about each of R question rows, computed when the question starts.
 
     ``plan`` [R, 6, 2] per-step displacements of the plan for the row's seed (cumulated, exactly the
-    trajectory route's waypoints); ``voxel`` [R, 3] the question's last written position (−1: none) and
-    ``readout`` the heads there (rows without a position read the ego's own cell, masked by ``has_voxel``).
+    trajectory route's waypoints); ``readout`` the heads at the question's last written position, and
+    ``has_voxel`` [R] whether it has one (rows without read zeros and free).
     """
 
     plan: torch.Tensor
-    voxel: torch.Tensor
     has_voxel: torch.Tensor
     readout: VoxelReadout
     ego: torch.Tensor  # [R, 5]
