@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import os
 import platform
 import statistics
@@ -36,12 +35,13 @@ import time
 from collections import defaultdict
 
 import torch
+from stock_generate import continue_prefix, question_embeddings, transformers_llm
 from transformers import Qwen2ForCausalLM
 
 from drivepi.clients.wire import Scene
 from drivepi.model import DrivePI, load_default
-from drivepi.model.drivepi import PrefixState, plan_noise
-from drivepi.model.generation import DEFAULT_PLAN_SEED, SamplingParams
+from drivepi.model.drivepi import PrefixState
+from drivepi.model.generation import SamplingParams
 from drivepi.model.grounding import TRAJECTORY_CUE, VELOCITY_CUE
 from drivepi.model.preprocess import preprocess
 from drivepi.model.world import generate_scene
@@ -91,33 +91,17 @@ def reference_throughput(model: DrivePI, prefixes: dict, work: list[tuple[str, s
     return time.perf_counter() - started, tokens, answers
 
 
-def transformers_llm(model: DrivePI) -> Qwen2ForCausalLM:
-    """A stock ``Qwen2ForCausalLM`` around DrivePI's own LLM and LM head (the same modules, so the text
-    adapter's hooks run in it too)."""
-    llm = Qwen2ForCausalLM(model.config.text_config)
-    llm.model, llm.lm_head = model.llm, model.lm_head
-    return llm.to(model.device, model.dtype).eval()
-
-
 @torch.inference_mode()
 def transformers_throughput(model: DrivePI, llm: Qwen2ForCausalLM, prefixes: dict[str, PrefixState],
                             work: list[tuple[str, str]], max_new_tokens: int, reference: dict) -> tuple[float, int, int]:
     """Sequential ``generate()`` continuing each scene's cached prefix with the grounded question embeddings:
     (seconds, tokens, answers equal to the reference up to where the heads write their numbers)."""
     def run(scene_id: str, question: str, new_tokens: int) -> list[int]:
-        question_ids = model.layout.question_ids(question)
         prefix = prefixes[scene_id]
-        slots = torch.tensor([len(question_ids) - 1], device=model.device)
-        embeds, _ = model.text_embeddings(torch.tensor([question_ids], device=model.device), model.head_inputs(prefix),
-                                          slots, plan_noise(DEFAULT_PLAN_SEED, 1))
-        # generate() takes embeddings of the whole sequence and feeds only the part past its cache: the
-        # prefix part is a placeholder that is never read.
-        embeds = torch.cat([embeds.new_zeros(1, prefix.length, embeds.shape[2]), embeds], dim=1)
-        mask = torch.ones(1, prefix.length + len(question_ids), dtype=torch.long, device=model.device)
-        with model.text_adapter.active() if model.text_adapter is not None else contextlib.nullcontext():
-            out = llm.generate(inputs_embeds=embeds, past_key_values=prefix.cache(), attention_mask=mask,
-                               max_new_tokens=new_tokens, do_sample=False, pad_token_id=0, eos_token_id=None)
-        return out[0].tolist()  # (new tokens,): with inputs_embeds only the generated ids come back
+        embeds = question_embeddings(model, prefix, question)
+        embeds = torch.cat([embeds.new_zeros(1, prefix.length, embeds.shape[2]), embeds], dim=1)  # placeholders
+        mask = torch.ones(1, embeds.shape[1], dtype=torch.long, device=model.device)
+        return continue_prefix(model, llm, embeds, prefix.cache(), mask, new_tokens)[0].tolist()
 
     run(*work[0], 4)  # warm-up
     tokens = same = 0
