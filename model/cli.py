@@ -39,6 +39,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--text-batch-size", type=int, default=4, help="the text stage: cached scenes per step")
     train.add_argument("--consistency", type=float, default=1.0,
                        help="the text stage: weight of the heads' own answers against the truth's")
+    train.add_argument("--heads-scenes", type=int, default=1200, help="the heads stage: scenes in its prefix cache")
+    train.add_argument("--heads-batch-size", type=int, default=4, help="the heads stage: cached scenes per step")
     train.add_argument("--plan-scenes", type=int, default=1200, help="the plan stage: scenes in its prefix cache")
     train.add_argument("--plan-batch-size", type=int, default=16, help="the plan stage: cached scenes per step")
     train.add_argument("--checkpoint-every", type=int, default=25, help="steps between checkpoints")
@@ -161,7 +163,8 @@ def run_train(args: argparse.Namespace) -> None:
                              checkpoint_every=args.checkpoint_every, threads=args.threads, device=args.device,
                              loader_workers=args.loader_workers, text_scenes=args.text_scenes,
                              text_batch_size=args.text_batch_size, plan_scenes=args.plan_scenes,
-                             plan_batch_size=args.plan_batch_size, consistency_weight=args.consistency, data=args.data)
+                             plan_batch_size=args.plan_batch_size, heads_scenes=args.heads_scenes,
+                             heads_batch_size=args.heads_batch_size, consistency_weight=args.consistency, data=args.data)
         trainer = Trainer(config)
     except ValueError as error:
         raise SystemExit(str(error)) from None

@@ -38,13 +38,13 @@ _LLM_PRESETS: dict[str, dict[str, Any]] = {
 _VISION_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(bev_channels=64, camera_channels=48, image_size=[96, 176], use_bev_skip=True,
                          use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
-                         use_spatial_plan=True),
+                         use_spatial_plan=True, dense_neck_blocks=4),
     "qwen2.5-0.5b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
                          use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
-                         use_spatial_plan=True),
+                         use_spatial_plan=True, dense_neck_blocks=4),
     "qwen2.5-3b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
                          use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
-                         use_spatial_plan=True),
+                         use_spatial_plan=True, dense_neck_blocks=4),
 }
 
 PRESETS = tuple(_LLM_PRESETS)
@@ -112,6 +112,8 @@ class DrivePIConfig(PreTrainedConfig):
     text_adapter_rank: int = 0
     # The planner's condition also reads a coarse 5×5 grid of the scene map (heads.SpatialCondition).
     use_spatial_plan: bool = False
+    # Residual dilated conv blocks between F_out (+ F_bev) and the occupancy and flow heads (heads.DenseNeck).
+    dense_neck_blocks: int = 0
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50

@@ -58,6 +58,28 @@ def world_sample(config: DrivePIConfig, seed: int, index: int, qa: QAConfig) -> 
                   torch.tensor(trajectory_steps(truth.trajectory)), records)
 
 
+def world_truth(seed: int, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Occupancy labels uint8 [X, Y, Z] and flow float32 [X, Y, Z, 2] of scene ``index`` (cameras not rendered:
+    the world and the LiDAR draw from their own streams, so the truth is :func:`world_sample`'s)."""
+    _, truth = generate_scene(scene_seed(seed, index), WorldConfig(with_cameras=False))
+    return torch.from_numpy(truth.labels), torch.from_numpy(truth.flow)
+
+
+class TruthIndices(Dataset):
+    """The world's ground truth at given indices (map-style, for a loader with workers)."""
+
+    def __init__(self, seed: int, indices: list[int]) -> None:
+        self.seed, self.indices = seed, indices
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, position: int) -> tuple[int, torch.Tensor, torch.Tensor]:
+        torch.set_num_threads(1)
+        index = self.indices[position]
+        return index, *world_truth(self.seed, index)
+
+
 def process_indices(start: int, stride: int) -> Iterator[int]:
     """Scene indices ``start, start+stride, …`` as this loader worker's share (each worker every W-th of them)."""
     info = get_worker_info()

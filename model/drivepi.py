@@ -46,9 +46,12 @@ from .grounding import (
 )
 from .heads import (
     ActionDiffusionHead,
+    DenseNeck,
     DenseTargets,
     FlowHead,
     HeadInputs,
+    NeckFuse,
+    NeckOutput,
     OccupancyHead,
     SpatialCondition,
     in_ego_clearance,
@@ -76,6 +79,9 @@ class PrefixState:
     ego_mask: torch.Tensor
     command: torch.Tensor
     bev: torch.Tensor | None = None
+    # What the heads read, kept once computed outside autograd (DrivePI.head_inputs): the dense neck is a few
+    # convolutions over the whole map, too dear to rerun for every question about the same scene.
+    heads: HeadInputs | None = field(default=None, repr=False, compare=False)
 
     @property
     def length(self) -> int:
@@ -88,6 +94,8 @@ class PrefixState:
     @property
     def nbytes(self) -> int:
         tensors = [*self.keys, *self.values, self.vision_hidden, self.ego, self.ego_mask, self.command, self.bev]
+        if self.heads is not None:
+            tensors += [self.heads.features, self.heads.dense]
         return sum(t.numel() * t.element_size() for t in tensors if t is not None)
 
     def select(self, index: int) -> PrefixState:
@@ -215,6 +223,7 @@ class DrivePI(PreTrainedModel):
         # The paper's ablation: heads read h = Σ softmax(w)_i F_i over all hidden states, or the last one.
         self.layer_weights = nn.Parameter(torch.zeros(text.num_hidden_layers + 1)) if config.use_hidden_weighting else None
         self.bev_decoder = BEVDecoder(config)
+        self.dense_neck = DenseNeck(config) if config.dense_neck_blocks else None
         self.heads = nn.ModuleDict({
             "occupancy": OccupancyHead(config),
             "flow": FlowHead(config),
@@ -226,10 +235,15 @@ class DrivePI(PreTrainedModel):
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
-        if isinstance(module, (BEVSkip, VoxelFeatureProjection, ZeroLinear, SpatialCondition)):
+        if isinstance(module, (BEVSkip, VoxelFeatureProjection, ZeroLinear, SpatialCondition, NeckOutput)):
             init.zeros_(module.weight)
             if module.bias is not None:
                 init.zeros_(module.bias)
+        elif isinstance(module, NeckFuse):  # F_out passes through; F_bev joins as training finds it useful
+            init.zeros_(module.weight)
+            init.zeros_(module.bias)
+            with torch.no_grad():
+                module.weight[:, : module.out_channels, 0, 0].copy_(torch.eye(module.out_channels))
         elif isinstance(module, nn.Conv2d):
             init.kaiming_normal_(module.weight, nonlinearity="relu")
         elif isinstance(module, SpatialProjector):
@@ -291,8 +305,19 @@ class DrivePI(PreTrainedModel):
         )
 
     def head_inputs(self, prefix: PrefixState) -> HeadInputs:
-        """What the dense heads read for a prefix: F_out, the ego status and the command."""
-        return HeadInputs(self.bev_decoder(prefix.vision_hidden, prefix.bev), prefix.ego, prefix.ego_mask, prefix.command)
+        """What the dense heads read for a prefix: F_out, the dense neck's map, the ego status and the command.
+
+        Outside autograd the result is kept on the prefix (a prefix never changes once encoded), so every
+        question about a cached scene reads the same maps without recomputing them.
+        """
+        if prefix.heads is not None:
+            return prefix.heads
+        features = self.bev_decoder(prefix.vision_hidden, prefix.bev)
+        dense = None if self.dense_neck is None else self.dense_neck(features, prefix.bev)
+        inputs = HeadInputs(features, prefix.ego, prefix.ego_mask, prefix.command, dense)
+        if not torch.is_grad_enabled():
+            prefix.heads = inputs
+        return inputs
 
     # ------------------------------------------------------------------------------------------ heads
 
@@ -325,8 +350,8 @@ class DrivePI(PreTrainedModel):
     def read_voxels(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor) -> VoxelReadout:
         """The occupancy and flow heads at ``voxels`` [N, 3] of scenes ``scenes`` [N]: what their routes return there."""
         n = torch.arange(len(voxels), device=voxels.device)
-        logits = self.heads["occupancy"].at(inputs.features, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
-        flow = self.heads["flow"].at(inputs.features, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
+        logits = self.heads["occupancy"].at(inputs.voxel_features, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
+        flow = self.heads["flow"].at(inputs.voxel_features, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
         label = logits.argmax(dim=-1)
         label[in_ego_clearance(voxels, tuple(self.config.occupancy_grid))] = FREE_LABEL
         return VoxelReadout(logits.softmax(dim=-1), label, flow * (label != FREE_LABEL)[:, None])
@@ -447,6 +472,37 @@ class DrivePI(PreTrainedModel):
         hidden, facts = self.text_forward(ids, cache, self.head_inputs(prefix), slots, plan_noise(plan_seed, 1))
         return self.next_token_logits(hidden[:, -1])[0], facts
 
+    @torch.no_grad()
+    def start_answers(self, prefixes: Sequence[PrefixState], questions: Sequence[Sequence[int]],
+                      plan_seeds: Sequence[int | None]) -> tuple[DynamicCache, torch.Tensor, torch.Tensor, HeadFacts]:
+        """Several questions' forwards in one batch, each over its own single-scene prefix (all prefixes have the
+        same length): the rows' KV cache, which of its columns are real tokens [R, T] (each question is
+        right-padded to the longest), first-token logits [R, V] and the rows' head facts.
+
+        Row r equals :meth:`start_answer` of ``prefixes[r]``, ``questions[r]`` and ``plan_seeds[r]``.
+        """
+        count, device = len(questions), self.device
+        longest = max(len(q) for q in questions)
+        pad = self.tokenizer.pad_token_id
+        ids = torch.tensor([list(q) + [pad] * (longest - len(q)) for q in questions], device=device)
+        lengths = torch.tensor([len(q) for q in questions], device=device)
+        # Right padding needs no attention mask here: a pad comes after every real token of its row.
+        layers = range(len(prefixes[0].keys))
+        cache = DynamicCache(ddp_cache_data=[(torch.cat([p.keys[i] for p in prefixes]),
+                                              torch.cat([p.values[i] for p in prefixes])) for i in layers])
+        inputs = [self.head_inputs(p) for p in prefixes]
+        dense = None if inputs[0].dense is None else torch.cat([i.dense for i in inputs])
+        batch_inputs = HeadInputs(*(torch.cat([getattr(i, name) for i in inputs]) for name in
+                                    ("features", "ego", "ego_mask", "command")), dense)
+        noise = torch.cat([plan_noise(seed, 1) if seed is not None else torch.randn(1, 1, NUM_WAYPOINTS, 2)
+                           for seed in plan_seeds])
+        hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise)
+        logits = self.next_token_logits(hidden[torch.arange(count, device=device), lengths - 1])
+        prefix_length = prefixes[0].length
+        columns = torch.arange(prefix_length + longest, device=device)[None]
+        real = columns < prefix_length + lengths[:, None]  # (R, T)
+        return cache, real, logits, facts
+
     def forward(self, scenes: SceneBatch | PrefixState, text_ids: torch.Tensor | Sequence[torch.Tensor] | None = None,
                 answer_slots: torch.Tensor | Sequence[torch.Tensor] | None = None, targets: DenseTargets | None = None,
                 detach_dense: bool = False, noise: torch.Tensor | None = None) -> DrivePIOutput:
@@ -463,8 +519,8 @@ class DrivePI(PreTrainedModel):
         groups = [] if text_ids is None else [text_ids] if isinstance(text_ids, torch.Tensor) else list(text_ids)
         slots = [answer_slots] if isinstance(answer_slots, torch.Tensor) or answer_slots is None else list(answer_slots)
         if isinstance(scenes, PrefixState):
-            prefix = scenes
-            features = self.bev_decoder(scenes.vision_hidden, scenes.bev)
+            prefix, bev = scenes, scenes.bev
+            features = self.bev_decoder(scenes.vision_hidden, bev)
         else:
             cache = DynamicCache(config=self.config.text_config) if groups else None
             _, vision, bev = self._prefix(scenes, cache)
@@ -472,12 +528,14 @@ class DrivePI(PreTrainedModel):
             if groups:
                 prefix = PrefixState([layer.keys for layer in cache.layers], [layer.values for layer in cache.layers],
                                      vision, scenes.ego, scenes.ego_mask, scenes.command)
-        inputs = HeadInputs(features, scenes.ego, scenes.ego_mask, scenes.command)
+        dense = None if self.dense_neck is None else self.dense_neck(features, bev if self.bev_decoder.skip else None)
+        inputs = HeadInputs(features, scenes.ego, scenes.ego_mask, scenes.command, dense)
         output = DrivePIOutput(features)
         if targets is not None:
             for head in self.heads.values():
                 output.losses.update(head.loss(inputs, targets))
-        text_inputs = HeadInputs(features.detach(), scenes.ego, scenes.ego_mask, scenes.command)
+        text_inputs = HeadInputs(features.detach(), scenes.ego, scenes.ego_mask, scenes.command,
+                                 None if dense is None else dense.detach())
         for ids, group_slots in zip(groups, slots * len(groups) if len(slots) == 1 else slots):
             output.text.append(self._text_rows(prefix, ids, group_slots, text_inputs, noise))
         return output

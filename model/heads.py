@@ -47,12 +47,22 @@ def in_ego_clearance(voxels: torch.Tensor, grid: tuple[int, int, int]) -> torch.
 
 @dataclass
 class HeadInputs:
-    """What every dense head reads: F_out [B, C, X, Y] and the ego status and command of the B scenes."""
+    """What every dense head reads: F_out [B, C, X, Y] and the ego status and command of the B scenes.
+
+    ``dense`` is the dense neck's map (:class:`DenseNeck`, when the model has one): what the occupancy and
+    flow heads read instead of F_out. The planner reads F_out.
+    """
 
     features: torch.Tensor
     ego: torch.Tensor  # [B, 5]
     ego_mask: torch.Tensor  # [B] bool
     command: torch.Tensor  # [B] long
+    dense: torch.Tensor | None = None  # [B, C, X, Y]
+
+    @property
+    def voxel_features(self) -> torch.Tensor:
+        """The map the occupancy and flow heads read."""
+        return self.features if self.dense is None else self.dense
 
 
 @dataclass
@@ -101,7 +111,7 @@ class ColumnHead(DenseHead):
         raise NotImplementedError
 
     def forward(self, inputs: HeadInputs) -> torch.Tensor:
-        x = self.final_conv(self.upsample(inputs.features)).permute(0, 2, 3, 1)  # (B, X, Y, C)
+        x = self.final_conv(self.upsample(inputs.voxel_features)).permute(0, 2, 3, 1)  # (B, X, Y, C)
         b, gx, gy, _ = x.shape
         return self.columns(x).view(b, gx, gy, self.z, self.channels)  # (B, X, Y, Z, channels)
 
@@ -168,13 +178,64 @@ class FlowHead(ColumnHead):
         return self.mlp
 
     def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
-        """L1 weighted 1.0 on dynamic and 0.01 on static occupied voxels (free ignored)."""
+        """L1 weighted 1.0 on dynamic and 0.01 on static occupied voxels (free ignored), plus 1 − cos of the
+        direction on moving ones: the L1 alone let the speed come out right with the heading wrong."""
         if targets.flow is None or targets.labels is None:
             return {}
-        return {"flow": losses.flow_loss(self(inputs), targets.flow, targets.labels.long())}
+        raw, labels = self(inputs), targets.labels.long()
+        magnitude = losses.flow_loss(raw, targets.flow, labels)
+        direction = losses.flow_direction_loss(raw, targets.flow, labels)
+        return {"flow": magnitude + direction, "flow/l1": magnitude, "flow/direction": direction}
 
     def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
         return raw.float()  # free voxels are zeroed with the occupancy labels (DrivePI.dense_heads)
+
+
+class NeckFuse(nn.Conv2d):
+    """The neck's 1×1 conv over [F_out, F_bev]; starts as F_out's identity (so the heads start as they were)."""
+
+    def __init__(self, in_channels: int, channels: int) -> None:
+        super().__init__(in_channels, channels, 1)
+
+
+class NeckOutput(nn.Conv2d):
+    """A neck block's last conv; starts at zero, so the block starts as the identity."""
+
+
+class NeckBlock(nn.Module):
+    """Residual 3×3 conv → GroupNorm → SiLU → 3×3 conv, dilated to widen the view."""
+
+    def __init__(self, channels: int, dilation: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
+        self.norm = nn.GroupNorm(8, channels)
+        self.out = NeckOutput(channels, channels, 3, padding=dilation, dilation=dilation)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.out(F.silu(self.norm(self.conv(x))))
+
+
+class DenseNeck(nn.Module):
+    """A BEV backbone between F_out and the occupancy and flow heads (the role FlashOcc's BEV encoder plays).
+
+    The heads alone see a 3×3 window of F_out, where the tiny LLM's tokens are coarse; the neck reads F_out
+    and the encoder's F_bev together through dilated residual blocks (dilations 1, 2, 4, 8: a ~60-cell view,
+    enough to see where a moving object's older LiDAR returns lie). It starts as the identity on F_out, so
+    a model trained without it loads with it and predicts exactly what it did.
+    """
+
+    dilations = (1, 2, 4, 8)
+
+    def __init__(self, config: DrivePIConfig) -> None:
+        super().__init__()
+        c = config.bev_channels
+        self.fuse = NeckFuse(2 * c if config.use_bev_skip else c, c)
+        self.blocks = nn.Sequential(*(NeckBlock(c, self.dilations[i % len(self.dilations)])
+                                      for i in range(config.dense_neck_blocks)))
+
+    def forward(self, features: torch.Tensor, bev: torch.Tensor | None) -> torch.Tensor:
+        x = features if bev is None else torch.cat([features, bev.to(features.dtype)], dim=1)
+        return self.blocks(self.fuse(x))
 
 
 class SpatialCondition(nn.Linear):

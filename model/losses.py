@@ -301,6 +301,19 @@ def flow_loss(
     return (error * weight).sum() / total_weight.clamp(min=_EPS)
 
 
+def flow_direction_loss(pred: Tensor, target: Tensor, labels: Tensor, *, dynamic_threshold: float = 0.2,
+                        free_index: int = FREE_LABEL) -> Tensor:
+    """Mean 1 − cos(pred, target) over occupied voxels moving faster than ``dynamic_threshold`` (0 if none).
+
+    The L1 of :func:`flow_loss` pays as much for a slow voxel's wrong heading as for a small speed error;
+    this term is the heading alone, scale-free.
+    """
+    moving = (target.float().norm(dim=-1) > dynamic_threshold) & (labels != free_index)
+    if not moving.any():
+        return _zero(pred)
+    return (1 - F.cosine_similarity(pred[moving].float(), target[moving].float(), dim=-1, eps=1e-6)).mean()
+
+
 def action_loss(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
     """L1 between trajectories ``pred``/``target`` [B, 6, 2], mean over elements.
 

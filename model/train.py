@@ -43,7 +43,7 @@ from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS
 from . import prompts
 from .checkpoint import DEFAULT_DIR, build_model, load_model
 from .config import DrivePIConfig
-from .dataset import Sample, SceneIndices, ShardStream, WorldStream, dataset_config_matches
+from .dataset import Sample, SceneIndices, ShardStream, TruthIndices, WorldStream, dataset_config_matches
 from .drivepi import DrivePI, DrivePIOutput, PrefixState, TextOutput, row_scenes
 from .grounding import NEARBY_CUE, plan_action
 from .heads import DenseTargets
@@ -52,11 +52,11 @@ from .preprocess import SceneBatch
 from .tokenizer import load_tokenizer
 from .world.dataengine import QAConfig
 
-STAGES = ("encoder", "align", "finetune", "plan", "text")
-CACHED_STAGES = frozenset({"plan", "text"})  # stages that train from the prefix cache, after the world stages
+STAGES = ("encoder", "align", "finetune", "heads", "plan", "text")
+CACHED_STAGES = frozenset({"heads", "plan", "text"})  # stages that train from the prefix cache, after the world stages
 ALL_TASKS = frozenset({"dense", "status", "class", "action", "trajectory", "caption"})
 STAGE_TASKS = {"encoder": frozenset({"dense"}), "align": frozenset({"caption"}), "finetune": ALL_TASKS,
-               "plan": frozenset({"dense"}), "text": ALL_TASKS - {"dense"}}
+               "heads": frozenset({"dense"}), "plan": frozenset({"dense"}), "text": ALL_TASKS - {"dense"}}
 
 
 @dataclass
@@ -69,8 +69,8 @@ class TrainConfig:
     seed: int = 0
     steps: dict[str, int] = field(default_factory=lambda: {"encoder": 300, "align": 30, "finetune": 470})
     batch_size: int = 2
-    lr: dict[str, float] = field(default_factory=lambda: {"encoder": 2e-3, "align": 1e-3, "finetune": 1e-3, "plan": 1e-3,
-                                                          "text": 1e-3})
+    lr: dict[str, float] = field(default_factory=lambda: {"encoder": 2e-3, "align": 1e-3, "finetune": 1e-3, "heads": 1e-3,
+                                                          "plan": 1e-3, "text": 1e-3})
     warmup_steps: int = 20
     weight_decay: float = 0.01
     grad_clip: float = 1.0
@@ -82,6 +82,9 @@ class TrainConfig:
                                                               "trajectory": 1, "caption": 1})
     text_batch_size: int = 4
     consistency_weight: float = 1.0  # weight of the heads' answer rows against the truth's (text-vs-head term)
+    # The heads stage: the dense neck and the occupancy and flow heads, from cached prefixes and their truth.
+    heads_scenes: int = 1200
+    heads_batch_size: int = 4
     # The plan stage: the planner alone, from cached prefixes; half of each step's scenes are turns.
     plan_scenes: int = 1200
     plan_batch_size: int = 16
@@ -299,6 +302,33 @@ class PrefixCache:
             print(file=sys.stderr)
         processes.barrier()
 
+    def truth_path(self, index: int) -> Path:
+        return self.directory / f"truth_{index:06d}.safetensors"
+
+    def build_truth(self, seed: int, count: int, workers: int, processes: Processes = Processes()) -> None:
+        """The ground truth (labels, moving voxels' flow) of scenes ``0 … count−1`` beside their prefixes, for
+        the heads stage; each process its share, resuming where a killed build stopped."""
+        missing = [i for i in range(processes.rank, count, processes.world_size) if not self.truth_path(i).is_file()]
+        loader = DataLoader(TruthIndices(seed, missing), batch_size=None, num_workers=workers,
+                            prefetch_factor=2 if workers else None)
+        for done, (index, labels, flow) in enumerate(loader, 1):
+            moving = flow.abs().sum(dim=-1).flatten().nonzero().flatten()
+            partial = self.truth_path(index).with_suffix(".partial")
+            save_file({"labels": labels, "flow_index": moving.to(torch.int32),
+                       "flow_values": flow.reshape(-1, 2)[moving].contiguous()}, str(partial))
+            partial.rename(self.truth_path(index))
+            print(f"\rtruth cache: {done}/{len(missing)} scenes", end="", file=sys.stderr, flush=True)
+        if missing:
+            print(file=sys.stderr)
+        processes.barrier()
+
+    def load_truth(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """A scene's labels uint8 [X, Y, Z] and flow float32 [X, Y, Z, 2]."""
+        t = load_file(str(self.truth_path(index)))
+        flow = torch.zeros(t["labels"].numel(), 2)
+        flow[t["flow_index"].long()] = t["flow_values"]
+        return t["labels"], flow.view(*t["labels"].shape, 2)
+
     def load_records(self, index: int) -> tuple[list[dict], list[list[float]]]:
         """A scene's QA records (captions ending as its heads describe it) and its true per-step displacements."""
         with safe_open(str(self.path(index)), framework="pt") as handle:
@@ -423,6 +453,9 @@ def trainable_parameters(model: DrivePI, stage: str) -> list[torch.nn.Parameter]
         chosen = list(model.projector.parameters())
         if model.ego_embed is not None:
             chosen += list(model.ego_embed.parameters())
+    elif stage == "heads":  # the dense neck, occupancy and flow: the prefix, F_out and the planner stay as they were
+        parts = [model.dense_neck, model.heads["occupancy"], model.heads["flow"]]
+        chosen = [p for part in parts if part is not None for p in part.parameters()]
     elif stage == "plan":  # the planner alone: occupancy and flow stay exactly what they were
         chosen = list(model.heads["action"].parameters())
     elif stage == "text":  # the text side only: every dense output stays exactly what it was
@@ -528,6 +561,9 @@ class Trainer:
                 prefix, steps = samples
                 targets = DenseTargets(None, None, steps, draws=config.plan_draws)
                 terms = dict((forward or model)(prefix, targets=targets).losses)
+            elif stage == "heads":
+                prefix, labels, flow = samples
+                terms = dict((forward or model)(prefix, targets=DenseTargets(labels, flow, None)).losses)
             else:
                 terms = training_step(model, samples, STAGE_TASKS[stage], config.questions_per_scene, rng,
                                       forward=forward)
@@ -575,7 +611,8 @@ class Trainer:
         if config.total_steps <= max(start, world_steps):
             return
         stages = {name for name, _ in config.stages}
-        sizes = {"text": (config.text_scenes, config.text_batch_size), "plan": (config.plan_scenes, config.plan_batch_size)}
+        sizes = {"text": (config.text_scenes, config.text_batch_size), "plan": (config.plan_scenes, config.plan_batch_size),
+                 "heads": (config.heads_scenes, config.heads_batch_size)}
         for name in stages & CACHED_STAGES:
             scenes, batch = sizes[name]
             if batch * processes.world_size > scenes:
@@ -585,6 +622,8 @@ class Trainer:
         cache = PrefixCache(self.out_dir / "prefixes")
         with torch.no_grad():  # scenes of their own (seed + 1), so the heads' readouts are as on unseen scenes
             cache.build(self.model, config.seed + 1, count, config.loader_workers, processes)
+        if "heads" in stages:
+            cache.build_truth(config.seed + 1, config.heads_scenes, config.loader_workers, processes)
         scene_qa, scene_steps = zip(*(cache.load_records(index) for index in range(count)))
         if "text" in stages:
             counts = np.zeros(len(prompts.ACTIONS))
@@ -609,6 +648,9 @@ class Trainer:
             prefix = PrefixState.concat([cache.load(int(index), self.model.device) for index in picks])
             if stage == "plan":
                 yield prefix, torch.tensor([scene_steps[int(index)] for index in picks], device=self.model.device)
+            elif stage == "heads":
+                labels, flow = zip(*(cache.load_truth(int(index)) for index in picks))
+                yield prefix, torch.stack(labels).to(self.model.device), torch.stack(flow).to(self.model.device)
             else:
                 yield prefix, [scene_qa[int(index)] for index in picks]
 
@@ -695,7 +737,7 @@ def plot_losses(log_path: Path, out_path: Path) -> None:
         values = np.array([r.get(term, np.nan) for r in records], dtype=float)
         if np.isfinite(values).any():
             ax.plot(steps, _smooth(values), label=term)
-    for stage, colour in zip(STAGES, ("#eef", "#efe", "#fee", "#eff", "#ffe")):
+    for stage, colour in zip(STAGES, ("#eef", "#efe", "#fee", "#fef", "#eff", "#ffe")):
         at = steps[[r["stage"] == stage for r in records]]
         if len(at):
             ax.axvspan(at.min() - 1, at.max(), color=colour, zorder=0)

@@ -146,15 +146,29 @@ def test_init_from_qwen_cli(tmp_path, scenes, capsys, tie):
 
 def test_checkpoint_without_the_bev_skip_loads_with_it_unchanged(scenes, tmp_path):
     """use_bev_skip starts at zero: a checkpoint trained without it, loaded with it on, predicts the same."""
-    config = DrivePIConfig.from_preset("tiny", use_bev_skip=False)
+    # (the dense neck reads F_bev too when the skip is on, so it is off here: its input width follows the skip)
+    config = DrivePIConfig.from_preset("tiny", use_bev_skip=False, dense_neck_blocks=0)
     without = DrivePI(config)
     without.attach_tokenizer(load_tokenizer(DEFAULT_DIR))
     without.save_pretrained(tmp_path)
     assert not any(k.startswith("bev_decoder.skip") for k in load_file(tmp_path / "model.safetensors"))
-    with_skip = load_model(tmp_path, use_bev_skip=True)
+    with_skip = load_model(tmp_path, use_bev_skip=True)  # (the neck stays off: it was saved without one)
     assert with_skip.bev_decoder.skip is not None and not with_skip.bev_decoder.skip.weight.any()
     before, after = without.eval().predict(scenes[:1])[0], with_skip.predict(scenes[:1])[0]
     assert (before.occupancy == after.occupancy).all() and (before.flow == after.flow).all()
     assert (before.trajectory == after.trajectory).all()
     with pytest.raises(ValueError, match="use_bev_skpi: not a DrivePI config field"):
         load_model(tmp_path, use_bev_skpi=True)
+
+
+def test_checkpoint_without_the_dense_neck_loads_with_it_unchanged(scenes, tmp_path):
+    """The dense neck starts as the identity on F_out: a model saved without it predicts the same with it."""
+    without = DrivePI(DrivePIConfig.from_preset("tiny", dense_neck_blocks=0))
+    without.attach_tokenizer(load_tokenizer(DEFAULT_DIR))
+    without.save_pretrained(tmp_path)
+    with_neck = load_model(tmp_path, dense_neck_blocks=4)
+    assert len(with_neck.dense_neck.blocks) == 4
+    before, after = without.eval().predict(scenes[:1])[0], with_neck.predict(scenes[:1])[0]
+    assert (before.occupancy == after.occupancy).all()
+    assert torch.allclose(torch.as_tensor(before.flow), torch.as_tensor(after.flow), atol=1e-5)
+    assert (before.trajectory == after.trajectory).all()

@@ -73,7 +73,9 @@ def test_forward_output_and_loss_terms(model, scenes):
         assert torch.equal(labels, model.dense_heads(encode(model, scenes[:1]))[0])
         targets = DenseTargets(labels.long(), torch.zeros(1, *GRID_SHAPE, 2), torch.zeros(1, 6, 2))
         terms = model(batch, targets=targets).losses
-    assert {"occ", "occ/focal", "occ/geo_scal", "occ/sem_scal", "occ/lovasz", "flow", "action"} == set(terms)
+    assert {"occ", "occ/focal", "occ/geo_scal", "occ/sem_scal", "occ/lovasz", "flow", "flow/l1", "flow/direction",
+            "action"} == set(terms)
+    assert torch.allclose(terms["flow"], terms["flow/l1"] + terms["flow/direction"])
     assert all(torch.isfinite(v) for v in terms.values())
 
 
@@ -227,9 +229,10 @@ NO_GRAD_EXPECTED: set[str] = {"grounding.probe.weight", "grounding.probe.bias"}
 def waits_for_its_zero_output(name: str) -> bool:
     """Parts added at zero (the head readouts' and the adapter's output layers): the layers before them get a
     gradient only once the output layer has moved off zero, which one backward pass does not do; the answer
-    context reads the answer slot's (zero) output."""
+    context reads the answer slot's (zero) output; a dense neck block's layers wait for its last conv."""
     return (name.startswith(("head_readout.mlp.0.", "answer_slot.mlp.0.", "answer_context."))
-            or (name.startswith("text_adapter.") and ".down." in name))
+            or (name.startswith("text_adapter.") and ".down." in name)
+            or (name.startswith("dense_neck.blocks.") and ".out." not in name))
 
 
 def test_gradients_reach_every_trainable_part(model, scenes):
