@@ -7,7 +7,7 @@ in the batch.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -89,14 +89,40 @@ class TokenSampler:
     def sample(self, logits: torch.Tensor) -> int:
         if self.params.is_greedy:
             return int(logits.argmax())
-        scores = logits.float().cpu()[None]  # (1, V)
+        return self.draw(self.probabilities(logits[None])[0], logits)
+
+    def probabilities(self, logits: torch.Tensor) -> torch.Tensor:
+        """Warped probabilities [N, V] of rows ``logits`` [N, V] that share this sampler's parameters."""
+        scores = logits.float().cpu()
         for warper in self.warpers:
             scores = warper(None, scores)
-        probs = scores.softmax(dim=-1)
+        return scores.softmax(dim=-1)
+
+    def draw(self, probs: torch.Tensor, logits: torch.Tensor) -> int:
+        """One token from ``probs`` [V] with this sequence's generator."""
         if not torch.isfinite(probs).all() and torch.isfinite(logits).all():
             # A tiny temperature overflows logits / T to inf (and inf - inf is NaN): its limit is greedy.
             return int(logits.argmax())
-        return int(torch.multinomial(probs[0], 1, generator=self.generator))
+        return int(torch.multinomial(probs, 1, generator=self.generator))
+
+
+def sample_rows(samplers: Sequence[TokenSampler], logits: torch.Tensor) -> list[int]:
+    """One token per row of ``logits`` [B, V], row r by ``samplers[r]``, as ``samplers[r].sample(logits[r])`` gives.
+
+    Vectorised where rows share the work: one argmax for every greedy row, one warp and softmax per group
+    of rows with the same temperature and top-p; each sampled row still draws with its own generator,
+    so a seeded answer does not depend on its batch.
+    """
+    tokens = logits.argmax(dim=-1).tolist()
+    groups: dict[tuple[float, float], list[int]] = {}
+    for row, sampler in enumerate(samplers):
+        if not sampler.params.is_greedy:
+            groups.setdefault((sampler.params.temperature, sampler.params.top_p), []).append(row)
+    for rows in groups.values():
+        probs = samplers[rows[0]].probabilities(logits[rows])
+        for row, row_probs in zip(rows, probs):
+            tokens[row] = samplers[row].draw(row_probs, logits[row])
+    return tokens
 
 
 @dataclass

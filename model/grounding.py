@@ -344,17 +344,24 @@ class AnswerWriter:
 
     def next(self, sampler: TokenSampler, logits: torch.Tensor) -> int:
         """The next token: a pending written one, else the sampler's pick from ``logits`` (within a choice's options)."""
-        if self.pending:
-            return self.pending.popleft()
-        if self.choice is not None:
-            so_far, options = self.choice
-            texts = _token_texts(self.tokenizer)
-            allowed = [i for i, piece in enumerate(texts)
-                       if piece and any(option.startswith(so_far + piece) for option in options)]
-            masked = torch.full_like(logits, float("-inf"))
-            masked[allowed] = logits[allowed]
-            return sampler.sample(masked)
-        return sampler.sample(logits)
+        forced = self.forced()
+        return forced if forced is not None else sampler.sample(self.constrain(logits))
+
+    def forced(self) -> int | None:
+        """The next of the heads' written tokens, if one is pending (then nothing is sampled)."""
+        return self.pending.popleft() if self.pending else None
+
+    def constrain(self, logits: torch.Tensor) -> torch.Tensor:
+        """``logits`` [V] kept to the tokens that leave a choice's options open (unchanged outside a choice)."""
+        if self.choice is None:
+            return logits
+        so_far, options = self.choice
+        texts = _token_texts(self.tokenizer)
+        allowed = [i for i, piece in enumerate(texts)
+                   if piece and any(option.startswith(so_far + piece) for option in options)]
+        masked = torch.full_like(logits, float("-inf"))
+        masked[allowed] = logits[allowed]
+        return masked
 
     def observe(self, text: str) -> None:
         """Look at the answer so far; queue the heads' numbers when it has just reached a cue, follow a choice."""

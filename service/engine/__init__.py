@@ -1,10 +1,10 @@
 """The serving engine: batching scheduler, scene cache and the worker that owns the model (DESIGN §8)."""
 
+from .config import EngineConfig
 from .engine import Engine, EngineStats
 from .errors import BatchFailed, Cancelled, DeadlineExceeded, Draining, EngineError, Overloaded, SceneNotFound
 from .observer import EngineObserver
 from .requests import TokenEvent, TokenStream
-from .scheduler import EngineConfig
 
 __all__ = [
     "BatchFailed", "Cancelled", "DeadlineExceeded", "Draining", "Engine", "EngineConfig", "EngineError",

@@ -31,16 +31,17 @@ import torch
 
 from drivepi.clients.wire import Scene
 from drivepi.model.drivepi import DrivePI, PrefixState
-from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler
-from drivepi.model.grounding import AnswerWriter
+from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler, sample_rows
+from drivepi.model.grounding import AnswerWriter, RowFacts
 from drivepi.model.preprocess import preprocess
 
+from .config import EngineConfig
 from .errors import BatchFailed, DeadlineExceeded, Draining, EngineError, SceneNotFound
 from .observer import EngineObserver
-from .requests import HeadsItem, PrefillItem, Sequence, TokenEvent, TokenStream, WorkItem
-from .runner import DecodeBatch, ModelRunner
+from .requests import OccupancyItem, PrefillItem, Sequence, TokenEvent, TokenStream, TrajectoryItem, WorkItem
+from .runner import ModelRunner
 from .scene_cache import SceneCache, SceneEntry
-from .scheduler import EngineConfig, Scheduler
+from .scheduler import Scheduler, StepPlan
 
 log = logging.getLogger("drivepi.engine")
 LANES = ("decode", "background")
@@ -81,7 +82,6 @@ class Engine:
         self.cache = SceneCache(config.cache_bytes, on_event=self.observer.on_cache)
         self.scheduler = Scheduler(config)
         self.runner = ModelRunner(model)
-        self.batch = DecodeBatch()
         self.healthy = True
         self.fatal_error: BaseException | None = None
         self._inflight: dict[tuple[str, str], WorkItem] = {}  # shared prefill / dense heads work by key
@@ -122,7 +122,8 @@ class Engine:
     def stats(self) -> EngineStats:
         with self._lock:
             depths = self.scheduler.depths()
-        return EngineStats(depths, len(self.batch), self.cache.nbytes, len(self.cache), self.is_alive)
+            running = len(self.scheduler.running)
+        return EngineStats(depths, running, self.cache.nbytes, len(self.cache), self.is_alive)
 
     async def drain(self, timeout: float = 30.0) -> bool:
         """Stop admitting, let queued and running work finish (up to ``timeout``), then stop the worker."""
@@ -134,7 +135,7 @@ class Engine:
             with self._lock:
                 # What a step has taken out of the queues is in neither: a joiner between its queue and
                 # the batch would otherwise look idle, and the worker would stop under it.
-                busy = self.is_alive and (self.scheduler.has_work(len(self.batch)) or any(self._taken.values()))
+                busy = self.is_alive and (self.scheduler.has_work() or any(self._taken.values()))
             if not busy or time.monotonic() >= deadline:
                 break
             await asyncio.sleep(0.01)
@@ -187,8 +188,8 @@ class Engine:
         entry = self.entry(scene_id)
         if entry.occupancy is not None:
             return entry.occupancy, entry.flow
-        item = HeadsItem(scene_id=scene_id, prefix=prefix, deadline=deadline)
-        return await self._shared(("heads", scene_id), item)
+        item = OccupancyItem(scene_id=scene_id, prefix=prefix, deadline=deadline)
+        return await self._shared(("occupancy", scene_id), item)
 
     async def trajectory(self, scene_id: str, num_samples: int = 1, seed: int | None = None,
                          deadline: float | None = None) -> np.ndarray:
@@ -196,7 +197,7 @@ class Engine:
         if num_samples < 1:
             raise ValueError("samples: must be at least 1")
         prefix = await self.prefix(scene_id, deadline)
-        item = HeadsItem(scene_id=scene_id, prefix=prefix, num_samples=num_samples, seed=seed, deadline=deadline)
+        item = TrajectoryItem(scene_id=scene_id, prefix=prefix, num_samples=num_samples, seed=seed, deadline=deadline)
         self._submit(item)
         return await asyncio.wrap_future(item.future)
 
@@ -257,26 +258,22 @@ class Engine:
 
     # -------------------------------------------------------------------------------- worker
 
-    def _has_work(self, lane: str | None) -> bool:
-        scheduler = self.scheduler
-        background = bool(scheduler.prefill or scheduler.heads)
-        decode = bool(scheduler.waiting or len(self.batch))
-        return {"background": background, "decode": decode}.get(lane, background or decode)
-
     def _loop(self, lane: str | None) -> None:
         # The background lane queues its kernels on a stream of its own, beside the decode lane's.
         stream = torch.cuda.Stream(self.model.device) if lane == "background" and self.model.device.type == "cuda" else None
+        scheduler = self.scheduler
         try:
             with torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext():
                 while True:
                     with self._wake:
-                        while not self._stopping and not self._has_work(lane):
+                        while not self._stopping and not scheduler.has_work(lane):
                             self._wake.wait()
                         if self._stopping:
                             break
-                        due = self.scheduler.prefill_due_in(time.monotonic())
-                        only_waiting_prefill = (due is not None and due > 0 and not self.scheduler.heads
-                                                and (lane == "background" or not self._has_work("decode")))
+                        due = scheduler.prefill_due_in(time.monotonic())
+                        only_waiting_prefill = (due is not None and due > 0 and not scheduler.queues["occupancy"]
+                                                and not scheduler.queues["trajectory"]
+                                                and (lane == "background" or not scheduler.has_work("decode")))
                         if only_waiting_prefill:
                             self._wake.wait(timeout=due)
                     self.step(lane)
@@ -290,39 +287,47 @@ class Engine:
             self._fail_everything(EngineError(f"the engine worker died: {exc}"))
 
     def step(self, lane: str | None = None) -> None:
-        """One scheduling round of ``lane``: background — a prefill batch and a heads batch; decode — the
-        joiners and one decode step; None — all of it, in that order."""
+        """One step of ``lane`` (decode, background; None: both): the scheduler plans it, the runner runs it,
+        :meth:`_postprocess` samples, emits and writes back."""
         now = self._step_started[lane] = time.monotonic()
-        background, decode = lane in (None, "background"), lane in (None, "decode")
         with self._lock:
-            prefills = self.scheduler.next_prefill(now) if background else []
-            heads = self.scheduler.next_heads(now) if background else []
-            joiners = self.scheduler.next_joiners(len(self.batch), now) if decode else []
-            dropped = self.scheduler.drain_dropped()
-            self._taken[lane] = [*prefills, *heads, *joiners]
-        for item, error in dropped:
-            if isinstance(error, DeadlineExceeded):
-                self.observer.on_rejection(error.kind)
-            else:
-                self.observer.on_cancel(self.scheduler.kind_of(item))
-            item.fail(error)
-        if prefills:
-            self._run_prefill(prefills)
-        if heads:
-            self._run_heads(heads)
-        for sequence in joiners:
-            self._join(sequence)
-        if decode and len(self.batch):
+            plan = self.scheduler.schedule(lane, now)
+            self._taken[lane] = plan.taken
+        self._report_dropped(plan)
+        if plan.prefills:
+            self._run_prefill(plan.prefills)
+        if plan.occupancy:
+            self._run_occupancy(plan.occupancy)
+        if plan.trajectories:
+            self._run_trajectories(plan.trajectories)
+        if plan.joiners:
+            self._join(plan.joiners)
+        if plan.decode and self.runner.rows:
             self._decode_step()
         with self._lock:
             self._taken[lane] = []
         self._step_started[lane] = None
 
-    def _run_prefill(self, items: list[PrefillItem]) -> None:
+    def _report_dropped(self, plan: StepPlan) -> None:
+        for item, error in plan.dropped:
+            if isinstance(error, DeadlineExceeded):
+                self.observer.on_rejection(error.kind)
+            else:
+                self.observer.on_cancel(self.scheduler.kind_of(item))
+            item.fail(error)
+        running = [item for item, _ in plan.dropped if isinstance(item, Sequence)]
+        if running:
+            self.runner.release(running)
+
+    def _started(self, kind: str, items: list[WorkItem]) -> float:
         started = time.monotonic()
         for item in items:
             item.started = started
-            self.observer.on_queue_time("prefill", started - item.submitted)
+            self.observer.on_queue_time(kind, started - item.submitted)
+        return started
+
+    def _run_prefill(self, items: list[PrefillItem]) -> None:
+        started = self._started("prefill", items)
         try:
             states = self.runner.prefill(items)
         except Exception as exc:
@@ -338,68 +343,129 @@ class Engine:
             item.resolve(state)
         self.cache.refresh()
 
-    def _run_heads(self, items: list[HeadsItem]) -> None:
-        started = time.monotonic()
-        for item in items:
-            item.started = started
-            self.observer.on_queue_time("heads", started - item.submitted)
-        dense = [item for item in items if item.num_samples == 0]
+    def _run_occupancy(self, items: list[OccupancyItem]) -> None:
+        started = self._started("occupancy", items)
         try:
-            if dense:
-                for item, (labels, flow) in zip(dense, self.runner.dense_heads(dense)):
-                    entry = self.cache.get(item.scene_id, count=False)
-                    if entry is not None:
-                        entry.occupancy, entry.flow = labels, flow
-                    item.resolve((labels, flow))
+            results = self.runner.occupancy(items)
         except Exception as exc:
-            log.exception("heads batch failed")
-            for item in dense:
+            log.exception("occupancy batch failed")
+            for item in items:
                 item.fail(BatchFailed(f"occupancy heads failed: {exc}"))
-        for item in items:
-            if item.num_samples:
-                try:
-                    item.resolve(self.runner.plan(item))
-                except Exception as exc:
-                    log.exception("planning failed")
-                    item.fail(BatchFailed(f"trajectory head failed: {exc}"))
-        self.observer.on_batch("heads", len(items), time.monotonic() - started)
+            return
+        for item, (labels, flow) in zip(items, results):
+            entry = self.cache.get(item.scene_id, count=False)
+            if entry is not None:
+                entry.occupancy, entry.flow = labels, flow
+            item.resolve((labels, flow))
+        self.observer.on_batch("occupancy", len(items), time.monotonic() - started)
         self.cache.refresh()
 
-    def _join(self, sequence: Sequence) -> None:
-        started = sequence.started = time.monotonic()
-        self.observer.on_queue_time("decode", started - sequence.submitted)
-        try:
-            cache, logits, facts = self.runner.start(sequence)
-            sequence.sampler = TokenSampler(sequence.params)
-            sequence.text = SequenceText(self.model.tokenizer, sequence.params, self.model.layout.stop_ids)
-            prefix = sequence.prefix
-            sequence.writer = AnswerWriter(self.model.tokenizer, facts,
-                                           describe=lambda: self.model.describe_surroundings(prefix))
-            self.batch.add(sequence, cache)
-        except Exception as exc:
-            log.exception("question prefill failed")
-            sequence.fail(BatchFailed(f"question prefill failed: {exc}"))
-            return
-        self.observer.on_batch("prefill_question", 1, time.monotonic() - started)
-        # The first token comes from the question forward itself.
-        self.observer.on_tokens(1)
-        if not self._accept(sequence, logits, time.monotonic()):
-            self.batch.keep([i for i, s in enumerate(self.batch.sequences) if s is not sequence])
+    def _run_trajectories(self, items: list[TrajectoryItem]) -> None:
+        started = self._started("trajectory", items)
+        for item in items:
+            try:
+                item.resolve(self.runner.plan(item))
+            except Exception as exc:
+                log.exception("planning failed")
+                item.fail(BatchFailed(f"trajectory head failed: {exc}"))
+        self.observer.on_batch("trajectory", len(items), time.monotonic() - started)
 
-    def _accept(self, sequence: Sequence, logits, now: float) -> bool:
-        """Sample and emit one token; False once the sequence is finished (result or error sent)."""
+    def _join(self, joiners: list[Sequence]) -> None:
+        """The joiners' questions in one batch; if it fails, each alone, so only a bad one fails."""
+        started = self._started("decode", joiners)
+        try:
+            logits, facts = self.runner.join(joiners)
+        except Exception as exc:
+            if len(joiners) > 1:
+                for sequence in joiners:
+                    self._join([sequence])
+                return
+            log.exception("question prefill failed")
+            joiners[0].fail(BatchFailed(f"question prefill failed: {exc}"))
+            with self._lock:
+                self.scheduler.finish(joiners)
+            return
+        for sequence, row_facts in zip(joiners, facts):
+            self._prepare(sequence, row_facts)
+        self.observer.on_batch("prefill_question", len(joiners), time.monotonic() - started)
+        # The first tokens come from the question forward itself.
+        self.observer.on_tokens(len(joiners))
+        self._postprocess(joiners, logits)
+
+    def _prepare(self, sequence: Sequence, facts: RowFacts) -> None:
+        model, prefix = self.model, sequence.prefix
+        sequence.sampler = TokenSampler(sequence.params)
+        sequence.text = SequenceText(model.tokenizer, sequence.params, model.layout.stop_ids)
+        sequence.writer = AnswerWriter(model.tokenizer, facts, describe=lambda: model.describe_surroundings(prefix))
+
+    def _decode_step(self) -> None:
+        sequences = list(self.runner.rows)
+        started = time.monotonic()
+        try:
+            logits = self.runner.decode()
+        except Exception as exc:
+            log.exception("decode step failed")
+            for sequence in sequences:
+                sequence.fail(BatchFailed(f"decode step failed: {exc}"))
+            with self._lock:
+                self.scheduler.finish(sequences)
+            self.runner.clear()
+            return
+        self.observer.on_batch("decode", len(sequences), time.monotonic() - started)
+        self.observer.on_tokens(len(sequences))
+        self._postprocess(sequences, logits)
+
+    def _postprocess(self, sequences: list[Sequence], logits: torch.Tensor) -> None:
+        """Pick each sequence's token (the heads' written ones, else sampled in one batch), emit the step's
+        events with one hop to the event loop, and write back: ended sequences leave the running set and
+        free their rows."""
+        now = time.monotonic()
+        tokens = self._pick_tokens(sequences, logits)
+        outbox: list = []
+        ended = [s for s, token in zip(sequences, tokens) if not self._accept(s, token, now, outbox)]
+        TokenStream.push_all(outbox)
+        if ended:
+            with self._lock:
+                self.scheduler.finish(ended)
+            self.runner.release(ended)
+
+    def _pick_tokens(self, sequences: list[Sequence], logits: torch.Tensor) -> list[int | BaseException]:
+        tokens: list[int | BaseException | None] = [s.writer.forced() for s in sequences]
+        rows = [i for i, token in enumerate(tokens) if token is None]
+        if not rows:
+            return tokens
+        constrained = [sequences[i].writer.constrain(logits[i]) for i in rows]
+        picked = torch.stack(constrained) if any(c is not logits[i] for c, i in zip(constrained, rows)) else logits[rows]
+        samplers = [sequences[i].sampler for i in rows]
+        try:
+            chosen = sample_rows(samplers, picked)
+        except Exception:  # e.g. NaN logits under top-p: find the row at fault, the others still get their token
+            chosen = []
+            for sampler, row_logits in zip(samplers, picked):
+                try:
+                    chosen.append(sampler.sample(row_logits))
+                except Exception as exc:
+                    log.exception("sampling failed")
+                    chosen.append(exc)
+        for i, token in zip(rows, chosen):
+            tokens[i] = token
+        return tokens
+
+    def _accept(self, sequence: Sequence, token: int | BaseException, now: float, outbox: list) -> bool:
+        """Take one token; False once the sequence is finished (result or error sent)."""
         text = sequence.text
         try:
-            token = sequence.writer.next(sequence.sampler, logits)
+            if isinstance(token, BaseException):
+                raise token
             index = len(text.token_ids)
             piece = text.add(token)
             sequence.writer.observe(text.text)
-        except Exception as exc:  # e.g. NaN logits under top-p: this sequence fails, not the worker
+        except Exception as exc:
             log.exception("sampling failed")
-            sequence.fail(BatchFailed(f"sampling failed: {exc}"))
+            sequence.emit(BatchFailed(f"sampling failed: {exc}"), outbox)
             return False
         if text.finish_reason != "eos_token":
-            sequence.emit(TokenEvent(index, token, piece))
+            sequence.emit(TokenEvent(index, token, piece), outbox)
             if index == 0:
                 self.observer.on_first_token(now - sequence.submitted)
             else:
@@ -408,50 +474,15 @@ class Engine:
         if text.finish_reason is None:
             return True
         prompt_tokens = sequence.prefix.length + len(sequence.question_ids)
-        sequence.emit(GenerationResult(text.text, text.token_ids, text.finish_reason, prompt_tokens))
+        sequence.emit(GenerationResult(text.text, text.token_ids, text.finish_reason, prompt_tokens), outbox)
         return False
-
-    def _decode_step(self) -> None:
-        now = time.monotonic()
-        live = []
-        for i, sequence in enumerate(self.batch.sequences):
-            if sequence.cancelled:
-                self.observer.on_cancel("decode")
-                sequence.fail(sequence.cancel_error())  # a caller still iterating gets an end, not a hang
-            elif sequence.is_expired(now):
-                self.observer.on_rejection("deadline_exceeded")
-                sequence.fail(DeadlineExceeded("the request deadline passed during generation"))
-            else:
-                live.append(i)
-        if len(live) < len(self.batch):
-            self.batch.keep(live)
-        if not len(self.batch):
-            return
-        started = time.monotonic()
-        try:
-            logits = self.runner.decode(self.batch)
-        except Exception as exc:
-            log.exception("decode step failed")
-            for sequence in self.batch.sequences:
-                sequence.fail(BatchFailed(f"decode step failed: {exc}"))
-            self.batch.clear()
-            return
-        finished = time.monotonic()
-        self.observer.on_batch("decode", len(self.batch), finished - started)
-        self.observer.on_tokens(len(self.batch))
-        keep = [i for i, sequence in enumerate(self.batch.sequences) if self._accept(sequence, logits[i], finished)]
-        if len(keep) < len(self.batch):
-            self.batch.keep(keep)
 
     def _fail_everything(self, error: EngineError) -> None:
         with self._lock:
-            queued = [*self.scheduler.prefill, *self.scheduler.heads, *self.scheduler.waiting]
-            self.scheduler.prefill.clear()
-            self.scheduler.heads.clear()
-            self.scheduler.waiting.clear()
+            queued = self.scheduler.take_everything()
             # Taken by the step that died, or shared work whose item is out of every queue: fail them too,
             # or their callers wait until their deadline (an await on a prefix has none).
             taken = [*(item for items in self._taken.values() for item in items), *self._inflight.values()]
-        for item in [*queued, *taken, *self.batch.sequences]:
+        for item in [*queued, *taken]:
             item.fail(error)
-        self.batch.clear()
+        self.runner.clear()

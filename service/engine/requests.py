@@ -48,12 +48,20 @@ class PrefillItem(WorkItem):
 
 
 @dataclass(eq=False)
-class HeadsItem(WorkItem):
-    """Dense heads (``num_samples == 0``) or a trajectory of ``num_samples`` samples for one scene."""
+class OccupancyItem(WorkItem):
+    """The occupancy and flow heads for one scene (batched with other scenes')."""
 
     scene_id: str = ""
     prefix: PrefixState | None = None
-    num_samples: int = 0
+
+
+@dataclass(eq=False)
+class TrajectoryItem(WorkItem):
+    """A trajectory of ``num_samples`` samples for one scene, from its own ``seed`` (so never batched)."""
+
+    scene_id: str = ""
+    prefix: PrefixState | None = None
+    num_samples: int = 1
     seed: int | None = None
 
 
@@ -83,6 +91,18 @@ class TokenStream:
         except RuntimeError:  # the loop is closed: nobody is listening any more
             pass
 
+    @staticmethod
+    def push_all(events: list[tuple[TokenStream, TokenEvent | GenerationResult | BaseException]]) -> None:
+        """Deliver a decode step's events with one cross-thread call per event loop (not one per token)."""
+        by_loop: dict[asyncio.AbstractEventLoop, list] = {}
+        for stream, event in events:
+            by_loop.setdefault(stream._loop, []).append((stream._queue, event))
+        for loop, pairs in by_loop.items():
+            try:
+                loop.call_soon_threadsafe(_put_all, pairs)
+            except RuntimeError:  # the loop is closed: nobody is listening any more
+                pass
+
     def cancel(self) -> None:
         if self.sequence is not None:
             self.sequence.cancelled = True
@@ -111,6 +131,11 @@ class TokenStream:
         return self.result
 
 
+def _put_all(pairs: list[tuple[asyncio.Queue, object]]) -> None:
+    for queue, event in pairs:
+        queue.put_nowait(event)
+
+
 @dataclass(eq=False)
 class Sequence(WorkItem):
     """One answer being generated: waiting to join, then running in the decode batch."""
@@ -127,9 +152,15 @@ class Sequence(WorkItem):
     last_token: int = -1
     last_token_time: float = 0.0
 
-    def emit(self, event: TokenEvent | GenerationResult | BaseException) -> None:
-        if self.stream is not None:
+    def emit(self, event: TokenEvent | GenerationResult | BaseException,
+             outbox: list[tuple[TokenStream, object]] | None = None) -> None:
+        """Send ``event`` to the stream now, or put it in ``outbox`` for :meth:`TokenStream.push_all`."""
+        if self.stream is None:
+            return
+        if outbox is None:
             self.stream.push(event)
+        else:
+            outbox.append((self.stream, event))
 
     def fail(self, error: BaseException) -> None:
         self.emit(error if isinstance(error, EngineError) else EngineError(str(error)))

@@ -55,12 +55,12 @@ def test_a_chosen_decode_step_fails_exactly_the_sequences_in_it(make_engine):
     calls, in_failed_step = [0], []
     decode = engine.runner.decode
 
-    def faulty(batch):
+    def faulty():
         calls[0] += 1
         if calls[0] == 9:
-            in_failed_step.extend(batch.sequences)
+            in_failed_step.extend(engine.runner.rows)
             raise RuntimeError("injected fault in decode step 9")
-        return decode(batch)
+        return decode()
 
     engine.runner.decode = faulty
     got = run(answers())
@@ -72,7 +72,7 @@ def test_a_chosen_decode_step_fails_exactly_the_sequences_in_it(make_engine):
         else:
             assert answer.token_ids == expected[i].token_ids, i
     assert engine.is_alive
-    assert wait_for(lambda: len(engine.batch) == 0)  # the worker drops finished rows just after answering
+    assert wait_for(lambda: not engine.runner.rows)  # the worker drops finished rows just after answering
 
 
 def test_a_chosen_prefill_batch_fails_only_its_scenes(make_engine):
@@ -116,9 +116,9 @@ def test_a_sampling_error_in_one_sequence_fails_only_that_sequence(make_engine):
     reference = [run(engine.answer(sid, q, greedy)) for q in QUESTIONS[:3]]
     decode, poisoned = engine.runner.decode, SamplingParams(max_new_tokens=10, temperature=0.8, top_p=0.9, seed=3)
 
-    def nan_for_the_sampled_row(batch):
-        logits = decode(batch).clone()  # (B, V); the runner's own is an inference-mode tensor
-        for row, sequence in enumerate(batch.sequences):
+    def nan_for_the_sampled_row():
+        logits = decode().clone()  # (B, V); the runner's own is an inference-mode tensor
+        for row, sequence in enumerate(engine.runner.rows):
             if sequence.params is poisoned and len(sequence.text.token_ids) >= 2:
                 logits[row] = torch.nan
         return logits
@@ -174,14 +174,14 @@ def test_a_failing_batch_is_a_500_in_the_error_shape_and_the_next_request_works(
     sid = "http-fault"
     runtime.engine.add_scene(sid, lidar_scene(740))
     faults = threading.Semaphore(1)
-    dense_heads = runtime.engine.runner.dense_heads
+    occupancy = runtime.engine.runner.occupancy
 
     def faulty(items):
         if faults.acquire(blocking=False):
             raise RuntimeError("injected heads fault")
-        return dense_heads(items)
+        return occupancy(items)
 
-    runtime.engine.runner.dense_heads = faulty
+    runtime.engine.runner.occupancy = faulty
 
     async def main():
         async with asgi_client(app) as client:

@@ -186,16 +186,16 @@ def test_drain_waits_for_a_sequence_between_its_queue_and_the_batch(make_engine)
     engine = make_engine(EngineConfig(max_running=1, max_batch_wait_ms=0))
     engine.add_scene("drain-join", lidar_scene(990))
     joining, release = threading.Event(), threading.Event()
-    start, calls = engine.runner.start, [0]
+    join, calls = engine.runner.join, [0]
 
-    def held_second_join(sequence):
+    def held_second_join(sequences):
         calls[0] += 1
         if calls[0] == 2:
             joining.set()
             assert release.wait(60)
-        return start(sequence)
+        return join(sequences)
 
-    engine.runner.start = held_second_join
+    engine.runner.join = held_second_join
 
     async def main():
         await engine.prefix("drain-join")

@@ -349,7 +349,7 @@ def test_metrics_names_and_values_move(client):
     assert moved("drivepi_inter_token_latency_seconds_count") == answered["usage"]["completion_tokens"] - 1
     assert moved("drivepi_queue_time_seconds_count", stage="prefill") == 1
     assert moved("drivepi_queue_time_seconds_count", stage="decode") == 1
-    assert moved("drivepi_batch_size_count", stage="heads") >= 1
+    assert moved("drivepi_batch_size_count", stage="occupancy") >= 1
     assert moved("drivepi_batch_size_count", stage="decode") >= 1
     assert moved("drivepi_preprocess_seconds_count") == 1
     assert moved("drivepi_scene_cache_hits_total") >= 1 and moved("drivepi_scene_cache_misses_total") >= 1

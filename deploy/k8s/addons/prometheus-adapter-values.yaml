@@ -9,7 +9,7 @@ prometheus:
   port: 9090
 rules:
   custom:
-    # drivepi_queue_depth{queue="prefill"|"heads"|"decode"} is a gauge read at each scrape: the
+    # drivepi_queue_depth{queue="prefill"|"occupancy"|"trajectory"|"decode"} is a gauge read at each scrape: the
     # requests waiting in each engine queue. Per pod, the sum over queues, averaged over a minute so
     # one burst between two scrapes does not add a replica. Prometheus' ServiceMonitor scrape adds
     # the namespace and pod labels the adapter maps to Kubernetes objects.

@@ -1,5 +1,5 @@
 # Scales on requests waiting in the engine's queues (drivepi_queue_depth, summed over its prefill,
-# heads and decode queues per pod), served to the HPA by prometheus-adapter with the rule in
+# occupancy, trajectory and decode queues per pod), served to the HPA by prometheus-adapter with the rule in
 # deploy/k8s/addons/prometheus-adapter-values.yaml. CPU would be a poor signal: a busy replica is at
 # 100% CPU whether or not anyone waits.
 apiVersion: autoscaling/v2
