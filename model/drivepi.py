@@ -27,6 +27,7 @@ import torch
 from torch import nn
 from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase, Qwen2Model
 from transformers import initialization as init
+from transformers.cache_utils import Cache
 
 from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS, Scene
 
@@ -359,21 +360,21 @@ class DrivePI(PreTrainedModel):
     # ------------------------------------------------------------------------------------------ text
 
     def text_embeddings(self, input_ids: torch.Tensor, inputs: HeadInputs | None = None,
-                        answer_slots: torch.Tensor | None = None,
-                        noise: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
+                        answer_slots: torch.Tensor | None = None, noise: torch.Tensor | None = None,
+                        row_scene: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
         """Token embeddings [R, L, C_l] of text rows with their grounding, and what the heads say about each row.
 
         ``inputs`` are the head inputs of the rows' S scenes (R / S rows per scene, scene by scene, as
-        ``DynamicCache.batch_repeat_interleave`` lays out a scene's questions); ``answer_slots`` [R] the
-        column of each row's answer slot (a question forward; None for decode steps, which carry no
-        grounding); ``noise`` the action head's noise [S, 1, 6, 2] for the rows' plans.
+        ``DynamicCache.batch_repeat_interleave`` lays out a scene's questions, unless ``row_scene`` [R] names
+        each row's); ``answer_slots`` [R] the column of each row's answer slot (a question forward; None for
+        decode steps, which carry no grounding); ``noise`` the action head's noise [S, 1, 6, 2] for the plans.
         """
         embeds = self.llm.embed_tokens(input_ids)
         rows, cols, voxels = self.layout.written_positions(input_ids)
         if len(rows) and inputs is None and (self.head_readout is not None or self.config.use_feature_grounding):
             raise ValueError("this model grounds written positions in the scene: pass the scene's head inputs")
-        scenes = None if inputs is None else row_scenes(torch.arange(len(input_ids), device=input_ids.device),
-                                                        len(input_ids), inputs.features.shape[0])
+        scenes = row_scene if row_scene is not None or inputs is None else row_scenes(
+            torch.arange(len(input_ids), device=input_ids.device), len(input_ids), inputs.features.shape[0])
         readout = None
         if inputs is not None and len(rows):
             with torch.no_grad():  # the text reads what the heads predict; the heads learn from their own losses
@@ -428,12 +429,13 @@ class DrivePI(PreTrainedModel):
     def text_forward(self, input_ids: torch.Tensor, cache: DynamicCache, inputs: HeadInputs | None = None,
                      answer_slots: torch.Tensor | None = None, noise: torch.Tensor | None = None,
                      attention_mask: torch.Tensor | None = None, position_ids: torch.Tensor | None = None,
-                     context: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
+                     context: torch.Tensor | None = None,
+                     row_scene: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
         """Extend ``cache`` by text rows ``input_ids`` [R, L]: their last hidden states [R, L, C_l] and head facts.
 
         ``context`` [R, C_l] is each row's answer context (``HeadFacts.context``), for decode steps.
         """
-        embeds, facts = self.text_embeddings(input_ids, inputs, answer_slots, noise)
+        embeds, facts = self.text_embeddings(input_ids, inputs, answer_slots, noise, row_scene)
         if context is not None:
             embeds = embeds + context[:, None].to(embeds.dtype)
         with self._text_positions():
@@ -474,29 +476,39 @@ class DrivePI(PreTrainedModel):
 
     @torch.no_grad()
     def start_answers(self, prefixes: Sequence[PrefixState], questions: Sequence[Sequence[int]],
-                      plan_seeds: Sequence[int | None]) -> tuple[DynamicCache, torch.Tensor, torch.Tensor, HeadFacts]:
+                      plan_seeds: Sequence[int | None], cache: Cache | None = None,
+                      ) -> tuple[Cache, torch.Tensor, torch.Tensor, HeadFacts]:
         """Several questions' forwards in one batch, each over its own single-scene prefix (all prefixes have the
         same length): the rows' KV cache, which of its columns are real tokens [R, T] (each question is
         right-padded to the longest), first-token logits [R, V] and the rows' head facts.
 
-        Row r equals :meth:`start_answer` of ``prefixes[r]``, ``questions[r]`` and ``plan_seeds[r]``.
+        ``cache`` holds the rows' prefix KV already (the engine's store, written in place); None: a new cache
+        of the prefixes. Row r equals :meth:`start_answer` of ``prefixes[r]``, ``questions[r]`` and
+        ``plan_seeds[r]``. The heads run once per distinct (scene, seed): most questions on one scene share
+        its readout maps and its plan.
         """
         count, device = len(questions), self.device
         longest = max(len(q) for q in questions)
         pad = self.tokenizer.pad_token_id
         ids = torch.tensor([list(q) + [pad] * (longest - len(q)) for q in questions], device=device)
         lengths = torch.tensor([len(q) for q in questions], device=device)
-        # Right padding needs no attention mask here: a pad comes after every real token of its row.
-        layers = range(len(prefixes[0].keys))
-        cache = DynamicCache(ddp_cache_data=[(torch.cat([p.keys[i] for p in prefixes]),
-                                              torch.cat([p.values[i] for p in prefixes])) for i in layers])
-        inputs = [self.head_inputs(p) for p in prefixes]
+        if cache is None:
+            layers = range(len(prefixes[0].keys))
+            cache = DynamicCache(ddp_cache_data=[(torch.cat([p.keys[i] for p in prefixes]),
+                                                  torch.cat([p.values[i] for p in prefixes])) for i in layers])
+        # A seedless row draws its own plan noise, so it shares its heads' run with no one.
+        keys = [(id(p), seed if seed is not None else ("row", row)) for row, (p, seed) in enumerate(zip(prefixes, plan_seeds))]
+        entries = list(dict.fromkeys(keys))
+        row_scene = torch.tensor([entries.index(key) for key in keys], device=device)
+        firsts = [keys.index(key) for key in entries]
+        inputs = [self.head_inputs(prefixes[row]) for row in firsts]
         dense = None if inputs[0].dense is None else torch.cat([i.dense for i in inputs])
         batch_inputs = HeadInputs(*(torch.cat([getattr(i, name) for i in inputs]) for name in
                                     ("features", "ego", "ego_mask", "command")), dense)
-        noise = torch.cat([plan_noise(seed, 1) if seed is not None else torch.randn(1, 1, NUM_WAYPOINTS, 2)
-                           for seed in plan_seeds])
-        hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise)
+        noise = torch.cat([plan_noise(plan_seeds[row], 1) if plan_seeds[row] is not None
+                           else torch.randn(1, 1, NUM_WAYPOINTS, 2) for row in firsts])
+        # Right padding needs no attention mask here: a pad comes after every real token of its row.
+        hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise, row_scene=row_scene)
         logits = self.next_token_logits(hidden[torch.arange(count, device=device), lengths - 1])
         prefix_length = prefixes[0].length
         columns = torch.arange(prefix_length + longest, device=device)[None]

@@ -34,6 +34,7 @@ from drivepi.model.drivepi import DrivePI, PrefixState
 from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler, sample_rows
 from drivepi.model.grounding import AnswerWriter, RowFacts
 from drivepi.model.preprocess import preprocess
+from drivepi.model.prompts import CAPTION_QUESTION
 
 from .config import EngineConfig
 from .errors import BatchFailed, DeadlineExceeded, Draining, EngineError, SceneNotFound
@@ -215,7 +216,16 @@ class Engine:
                             stream=stream, deadline=deadline, submitted=submitted)
         stream.sequence = sequence
         self._submit(sequence)
+        if question.strip() == CAPTION_QUESTION and self.config.background_lane:
+            # A caption writes the dense heads' account of the surroundings: run them on the background lane
+            # now, or the decode lane computes the whole map mid-answer and every stream waits for it.
+            self._speculate(self.occupancy(scene_id, deadline))
         return stream
+
+    @staticmethod
+    def _speculate(work) -> None:
+        task = asyncio.ensure_future(work)
+        task.add_done_callback(lambda t: t.cancelled() or t.exception())  # its failure is the caption's to meet
 
     async def answer(self, scene_id: str, question: str, params: SamplingParams = SamplingParams(),
                      deadline: float | None = None) -> GenerationResult:
@@ -352,10 +362,10 @@ class Engine:
             for item in items:
                 item.fail(BatchFailed(f"occupancy heads failed: {exc}"))
             return
-        for item, (labels, flow) in zip(items, results):
+        for item, (labels, flow, surroundings) in zip(items, results):
             entry = self.cache.get(item.scene_id, count=False)
             if entry is not None:
-                entry.occupancy, entry.flow = labels, flow
+                entry.occupancy, entry.flow, entry.surroundings = labels, flow, surroundings
             item.resolve((labels, flow))
         self.observer.on_batch("occupancy", len(items), time.monotonic() - started)
         self.cache.refresh()
@@ -393,10 +403,26 @@ class Engine:
         self._postprocess(joiners, logits)
 
     def _prepare(self, sequence: Sequence, facts: RowFacts) -> None:
-        model, prefix = self.model, sequence.prefix
+        model = self.model
         sequence.sampler = TokenSampler(sequence.params)
         sequence.text = SequenceText(model.tokenizer, sequence.params, model.layout.stop_ids)
-        sequence.writer = AnswerWriter(model.tokenizer, facts, describe=lambda: model.describe_surroundings(prefix))
+        sequence.writer = AnswerWriter(model.tokenizer, facts, describe=lambda: self._surroundings(sequence))
+
+    def _surroundings(self, sequence: Sequence) -> str:
+        """A caption's "Nearby: …" for the decode lane: what the background lane's occupancy run left with the
+        scene (a caption asks for it when submitted, so it is usually there), waiting for that run if it is
+        under way, else the dense heads here (the whole map: ~0.3 s on the tiny preset's CPU)."""
+        entry = self.cache.get(sequence.scene_id, count=False)
+        if entry is None or entry.surroundings is None:
+            with self._lock:
+                running = self._inflight.get(("occupancy", sequence.scene_id))
+            if running is not None and self.config.background_lane:
+                with contextlib.suppress(Exception):  # a failed run: compute it here instead
+                    running.future.result(timeout=self.config.stall_timeout_s or None)
+                entry = self.cache.get(sequence.scene_id, count=False)
+        if entry is not None and entry.surroundings is not None:
+            return entry.surroundings
+        return self.model.describe_surroundings(sequence.prefix)
 
     def _decode_step(self) -> None:
         sequences = list(self.runner.rows)

@@ -78,6 +78,26 @@ class RunningKV:
             store[rows, :, :width] = new
         for store, new in zip(self.values, (layer.values for layer in cache.layers)):
             store[rows, :, :width] = new
+        self.commit(real)
+
+    def join_cache(self, keys: list[list[torch.Tensor]], values: list[list[torch.Tensor]], question_width: int) -> Cache:
+        """A cache for n joiners' question forward, writing into the rows they will have: row i starts as
+        prefix i's KV (``keys[i]``, ``values[i]``: per layer [1, kv_heads, P, head_dim]), and the forward writes
+        the questions (right-padded to ``question_width``) after it. Call :meth:`commit` once it ran."""
+        count, length = len(keys), keys[0][0].shape[2]
+        self._reserve(self.size + count, length + question_width + 1, like=keys[0])
+        for row, (row_keys, row_values) in enumerate(zip(keys, values), start=self.size):
+            for store, new in zip(self.keys, row_keys):
+                store[row, :, :length] = new[0]
+            for store, new in zip(self.values, row_values):
+                store[row, :, :length] = new[0]
+        rows = slice(self.size, self.size + count)
+        return Cache(layers=[_BlockLayer(k, v, rows, length) for k, v in zip(self.keys, self.values)])
+
+    def commit(self, real: torch.Tensor) -> None:
+        """The rows after the last ones in use become the joiners', holding [n, T] columns of which ``real`` are."""
+        count, width = real.shape
+        rows = slice(self.size, self.size + count)
         self.valid[rows] = False
         self.valid[rows, :width] = real
         self.lengths[rows] = width
@@ -121,6 +141,37 @@ class RunningKV:
     def advance(self) -> None:
         self.lengths[: self.size] += 1
         self.positions[: self.size] += 1
+
+
+class _BlockLayer(CacheLayerMixin):
+    """One layer for a joiners' question forward: ``update`` writes the questions' keys and values [n, kv_heads,
+    Q, head_dim] after the prefix (columns P … P+Q) of the joiners' rows and returns those rows' first P+Q columns."""
+
+    is_sliding = False
+
+    def __init__(self, keys: torch.Tensor, values: torch.Tensor, rows: slice, length: int) -> None:
+        super().__init__()
+        self.store_keys, self.store_values, self.rows, self.length = keys, values, rows, length
+        self.width = length
+        self.is_initialized = True
+
+    def lazy_initialization(self, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
+        pass
+
+    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, *args, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
+        self.width = self.length + key_states.shape[2]
+        self.store_keys[self.rows, :, self.length : self.width] = key_states
+        self.store_values[self.rows, :, self.length : self.width] = value_states
+        return self.store_keys[self.rows, :, : self.width], self.store_values[self.rows, :, : self.width]
+
+    def get_mask_sizes(self, query_length: int) -> tuple[int, int]:
+        return self.length + query_length, 0
+
+    def get_seq_length(self) -> int:
+        return self.length
+
+    def get_max_length(self) -> int:
+        return -1
 
 
 class _InPlaceLayer(CacheLayerMixin):

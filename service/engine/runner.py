@@ -12,7 +12,7 @@ import torch
 
 from drivepi.model.drivepi import DrivePI, PrefixState
 from drivepi.model.generation import plan_seed
-from drivepi.model.grounding import RowFacts
+from drivepi.model.grounding import RowFacts, describe_surroundings
 from drivepi.model.preprocess import SceneBatch
 
 from .kv import RunningKV
@@ -35,12 +35,13 @@ class ModelRunner:
         return [state.select(i) for i in range(len(items))]
 
     @torch.inference_mode()
-    def occupancy(self, items: list[OccupancyItem]) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Occupancy and flow for several scenes in one batch."""
+    def occupancy(self, items: list[OccupancyItem]) -> list[tuple[np.ndarray, np.ndarray, str]]:
+        """Occupancy, flow and a caption's account of the surroundings for several scenes in one batch."""
         prefix = PrefixState.concat([item.prefix for item in items])
         labels, flow = self.model.dense_heads(prefix)
-        labels_np, flow_np = labels.cpu().numpy(), flow.to(torch.float16).cpu().numpy()
-        return [(labels_np[i], flow_np[i]) for i in range(len(items))]
+        labels_np, flow_np = labels.cpu().numpy(), flow.cpu().numpy()
+        return [(labels_np[i], flow_np[i].astype(np.float16), describe_surroundings(labels_np[i], flow_np[i]))
+                for i in range(len(items))]
 
     @torch.inference_mode()
     def plan(self, item: TrajectoryItem) -> np.ndarray:
@@ -51,10 +52,12 @@ class ModelRunner:
     def join(self, sequences: list[Sequence]) -> tuple[torch.Tensor, list[RowFacts]]:
         """The joiners' questions in one forward, their rows added to the store: first-token logits [n, V] and
         what the heads say about each question; each answer's context goes on its sequence."""
-        cache, real, logits, facts = self.model.start_answers(
-            [s.prefix for s in sequences], [s.question_ids for s in sequences],
-            [plan_seed(s.params) for s in sequences])
-        self.kv.add(cache, real)
+        prefixes = [s.prefix for s in sequences]
+        cache = self.kv.join_cache([p.keys for p in prefixes], [p.values for p in prefixes],
+                                   max(len(s.question_ids) for s in sequences))
+        _, real, logits, facts = self.model.start_answers(prefixes, [s.question_ids for s in sequences],
+                                                          [plan_seed(s.params) for s in sequences], cache)
+        self.kv.commit(real)
         self.rows += sequences
         for row, sequence in enumerate(sequences):
             sequence.context = None if facts.context is None else facts.context[row]

@@ -28,6 +28,7 @@ class SceneEntry:
     prefix: PrefixState | None = None
     occupancy: np.ndarray | None = None  # uint8 [X, Y, Z]
     flow: np.ndarray | None = None  # float16 [X, Y, Z, 2]: what the wire sends, half the memory
+    surroundings: str | None = None  # a caption's "Nearby: …" as the dense heads say it, with the occupancy
     # The uploaded (name, JPEG/PNG bytes) per camera, for viewers; counted in the cache bound like the rest.
     images: tuple[tuple[str, bytes], ...] = ()
     scene_bytes: int = field(init=False)

@@ -19,7 +19,7 @@ from drivepi.service.engine import (
 def test_a_failing_batch_fails_only_its_requests(make_engine, engine_scenes, reference_answer):
     engine = make_engine(EngineConfig(max_running=3, max_batch_wait_ms=0))
     add_scenes(engine, engine_scenes)
-    faults = {"prefill": 1, "decode": 1, "occupancy": 1}
+    faults = {"prefill": 1, "decode": 1, "occupancy": 0}
 
     def faulty(name, call, when=lambda *args: True):
         def wrapper(*args):
@@ -44,7 +44,11 @@ def test_a_failing_batch_fails_only_its_requests(make_engine, engine_scenes, ref
                    for question in QUESTIONS[:3]]
         streams.append(await engine.generate("scene-0", QUESTIONS[3], short))
         answers = await asyncio.gather(*(stream.collect() for stream in streams), return_exceptions=True)
-        # Dense heads fail; a trajectory in the same round does not.
+        # Dense heads fail (armed now: the caption above ran them once already); a trajectory in the same round
+        # does not.
+        await engine.occupancy("scene-0")
+        faults["occupancy"] = 1
+        engine.entry("scene-0").occupancy = None
         heads = await asyncio.gather(engine.occupancy("scene-0"), engine.trajectory("scene-0", 2, seed=0),
                                      return_exceptions=True)
         labels, _flow = await engine.occupancy("scene-0")

@@ -36,7 +36,8 @@ def test_observer_receives_queue_times_batches_latencies_and_tokens(make_engine,
     # Joiners run their questions together: every question once, in batches of at most max_running.
     assert sum(observer.batches["prefill_question"]) == len(jobs) and max(observer.batches["prefill_question"]) <= 4
     assert 1 < max(observer.batches["decode"]) <= 4
-    assert observer.batches["occupancy"] == [1] and observer.batches["trajectory"] == [1]
+    # The captions ran the occupancy heads of both scenes (the later occupancy request found scene-0's cached).
+    assert sum(observer.batches["occupancy"]) == 2 and observer.batches["trajectory"] == [1]
     assert all(s >= 0 for seconds in observer.batch_seconds.values() for s in seconds)
     emitted = [len(answer.token_ids) for answer in answers]
     assert len(observer.first_tokens) == sum(1 for n in emitted if n) and all(t > 0 for t in observer.first_tokens)

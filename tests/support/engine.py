@@ -26,11 +26,12 @@ def add_scenes(engine, scenes: dict[str, Scene]) -> None:
 
 
 async def settle(engine, timeout: float = 10.0):
-    """Wait until nothing is queued or running (a cancel is noticed at the worker's next step)."""
+    """Wait until nothing is queued, running or in flight (a cancel is noticed at the worker's next step; a
+    caption's speculative occupancy run may still be on the background lane)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         stats = engine.stats()
-        if stats.running == 0 and not any(stats.queue_depths.values()):
+        if stats.running == 0 and not any(stats.queue_depths.values()) and not engine._inflight:
             return stats
         await asyncio.sleep(0.01)
     raise AssertionError(f"the engine did not settle: {engine.stats()}")
