@@ -31,6 +31,7 @@ from transformers.cache_utils import Cache
 
 from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS, Scene
 
+from .attention import ATTENTION, SharedPrefix
 from .config import DrivePIConfig
 from .encoder import BEVEncoder
 from .generation import DEFAULT_PLAN_SEED, GenerationResult, SamplingParams, generate
@@ -233,6 +234,8 @@ class DrivePI(PreTrainedModel):
         self.tokenizer: PreTrainedTokenizerBase | None = None
         self.layout: PromptLayout | None = None
         self.post_init()
+        # SDPA, plus decode steps whose rows share their scenes' prefixes (attention.py).
+        self.llm.config._attn_implementation = ATTENTION
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
@@ -429,18 +432,20 @@ class DrivePI(PreTrainedModel):
     def text_forward(self, input_ids: torch.Tensor, cache: DynamicCache, inputs: HeadInputs | None = None,
                      answer_slots: torch.Tensor | None = None, noise: torch.Tensor | None = None,
                      attention_mask: torch.Tensor | None = None, position_ids: torch.Tensor | None = None,
-                     context: torch.Tensor | None = None,
-                     row_scene: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
+                     context: torch.Tensor | None = None, row_scene: torch.Tensor | None = None,
+                     shared_prefix: SharedPrefix | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
         """Extend ``cache`` by text rows ``input_ids`` [R, L]: their last hidden states [R, L, C_l] and head facts.
 
-        ``context`` [R, C_l] is each row's answer context (``HeadFacts.context``), for decode steps.
+        ``context`` [R, C_l] is each row's answer context (``HeadFacts.context``), for decode steps;
+        ``shared_prefix`` the scenes' prefixes when ``cache`` holds only the rows' own tokens (attention.py).
         """
         embeds, facts = self.text_embeddings(input_ids, inputs, answer_slots, noise, row_scene)
         if context is not None:
             embeds = embeds + context[:, None].to(embeds.dtype)
+        extra = {} if shared_prefix is None else {"shared_prefix": shared_prefix}
         with self._text_positions():
             out = self.llm(inputs_embeds=embeds, cache=cache, use_cache=True, attention_mask=attention_mask,
-                           position_ids=position_ids)
+                           position_ids=position_ids, **extra)
         return out.last_hidden_state, facts
 
     def next_token_logits(self, hidden: torch.Tensor) -> torch.Tensor:
@@ -449,14 +454,16 @@ class DrivePI(PreTrainedModel):
         logits[:, len(self.tokenizer):] = float("-inf")
         return logits
 
-    def decode_tokens(self, input_ids: torch.Tensor, cache: DynamicCache, attention_mask: torch.Tensor | None = None,
-                      position_ids: torch.Tensor | None = None, context: torch.Tensor | None = None) -> torch.Tensor:
+    def decode_tokens(self, input_ids: torch.Tensor, cache: Cache, attention_mask: torch.Tensor | None = None,
+                      position_ids: torch.Tensor | None = None, context: torch.Tensor | None = None,
+                      shared_prefix: SharedPrefix | None = None) -> torch.Tensor:
         """A decode step: extend ``cache`` by ``input_ids`` [B, L]; next-token logits [B, V] of the last position.
 
-        ``context`` [B, C_l]: each row's answer context from its question (``start_answer``'s facts).
+        ``context`` [B, C_l]: each row's answer context from its question (``start_answer``'s facts);
+        ``shared_prefix``: the rows' scene prefixes, when ``cache`` holds only what follows them.
         """
         hidden, _ = self.text_forward(input_ids, cache, attention_mask=attention_mask, position_ids=position_ids,
-                                      context=context)
+                                      context=context, shared_prefix=shared_prefix)
         return self.next_token_logits(hidden[:, -1])
 
     @torch.no_grad()

@@ -1,15 +1,16 @@
-"""The running sequences' KV cache, written in place.
+"""The running sequences' KV cache: each scene's prefix once, each row's own tokens written in place.
 
 A ``DynamicCache`` grows by ``torch.cat``: every decode step copied the whole batch's KV once per layer,
-and on the tiny preset at 32 running that copy was two thirds of the step. Here every layer keeps one
-store [rows, kv_heads, columns, head_dim]; row r holds sequence r's tokens from column 0 on, and a
-step writes each row's new token at that row's own length. Rows grow by doubling and columns by
-blocks, so the store is copied only when it grows. A sequence that leaves hands its row to the last
-one (one row moves, not the batch). Joiners' questions are right-padded to their longest, so a row can
-hold pads between its question and its answer: ``valid`` masks them out of attention.
-
-Sequences of different lengths attend with a [B, 1, 1, W] boolean mask over the first W columns
-(W = the longest row + 1); positions are each row's count of real tokens, as the reference path has.
+and on the tiny preset at 32 running that copy was two thirds of the step. Then, with the copies gone,
+the step was bound by reading the KV: every row held (and read) its own copy of its scene's 503-token
+prefix. Here a row holds only what follows the prefix — its question and its answer — in one store per
+layer [rows, kv_heads, columns, head_dim], from column 0, and a step writes each row's new token at that
+row's own length; the prefixes stay where the scene cache keeps them (``PrefixState``, shared, never
+copied) and each step's attention reads each one once for all the rows on it
+(:mod:`drivepi.model.attention`). Rows grow by doubling and columns by blocks, so the store is copied
+only when it grows. A sequence that leaves hands its row to the last one (one row moves, not the batch).
+Joiners' questions are right-padded to their longest, so a row can hold pads between its question and
+its answer: ``valid`` masks them out of attention.
 """
 
 from __future__ import annotations
@@ -17,6 +18,9 @@ from __future__ import annotations
 import torch
 from transformers import DynamicCache
 from transformers.cache_utils import Cache, CacheLayerMixin
+
+from drivepi.model.attention import SharedPrefix
+from drivepi.model.drivepi import PrefixState
 
 
 class RunningKV:
@@ -28,11 +32,12 @@ class RunningKV:
         self.clear()
 
     def clear(self) -> None:
-        self.keys: list[torch.Tensor] = []  # per layer [rows, kv_heads, columns, head_dim]
+        self.keys: list[torch.Tensor] = []  # per layer [rows, kv_heads, columns, head_dim]: the rows' own tokens
         self.values: list[torch.Tensor] = []
         self.valid = torch.zeros(0, 0, dtype=torch.bool)  # [rows, columns]: a real token sits there
         self.lengths = torch.zeros(0, dtype=torch.long)  # [rows]: columns used (real or pad)
-        self.positions = torch.zeros(0, dtype=torch.long)  # [rows]: real tokens, the next token's position
+        self.positions = torch.zeros(0, dtype=torch.long)  # [rows]: real tokens with the prefix, the next position
+        self.prefixes: list[PrefixState] = []  # [rows]: the scene prefix each row follows
         self.size = 0  # rows in use
 
     def __len__(self) -> int:
@@ -40,6 +45,7 @@ class RunningKV:
 
     @property
     def nbytes(self) -> int:
+        """The store's own bytes (the prefixes belong to the scene cache)."""
         return sum(t.numel() * t.element_size() for t in (*self.keys, *self.values))
 
     def _reserve(self, rows: int, columns: int, like: list[torch.Tensor] | None = None) -> None:
@@ -68,40 +74,24 @@ class RunningKV:
         self.lengths = torch.cat([self.lengths, self.lengths.new_zeros(new_rows - have_rows)]).to(device)
         self.positions = torch.cat([self.positions, self.positions.new_zeros(new_rows - have_rows)]).to(device)
 
-    def add(self, cache: DynamicCache, real: torch.Tensor) -> None:
-        """Append rows: a joiners' cache [n, kv_heads, T, head_dim] per layer, with which columns are real [n, T]."""
-        count, width = real.shape
-        keys = [layer.keys for layer in cache.layers]
+    def add(self, cache: DynamicCache, real: torch.Tensor, prefixes: list[PrefixState]) -> None:
+        """Append rows from a joiners' cache [n, kv_heads, P + T, head_dim] per layer over ``prefixes`` (one per
+        row, all P long), with which columns are real [n, P + T]: the rows keep the T columns after the prefix."""
+        start = prefixes[0].length
+        own = real[:, start:]
+        count, width = own.shape
+        keys = [layer.keys[:, :, start:] for layer in cache.layers]
         self._reserve(self.size + count, width + 1, like=keys)
         rows = slice(self.size, self.size + count)
         for store, new in zip(self.keys, keys):
             store[rows, :, :width] = new
-        for store, new in zip(self.values, (layer.values for layer in cache.layers)):
+        for store, new in zip(self.values, (layer.values[:, :, start:] for layer in cache.layers)):
             store[rows, :, :width] = new
-        self.commit(real)
-
-    def join_cache(self, keys: list[list[torch.Tensor]], values: list[list[torch.Tensor]], question_width: int) -> Cache:
-        """A cache for n joiners' question forward, writing into the rows they will have: row i starts as
-        prefix i's KV (``keys[i]``, ``values[i]``: per layer [1, kv_heads, P, head_dim]), and the forward writes
-        the questions (right-padded to ``question_width``) after it. Call :meth:`commit` once it ran."""
-        count, length = len(keys), keys[0][0].shape[2]
-        self._reserve(self.size + count, length + question_width + 1, like=keys[0])
-        for row, (row_keys, row_values) in enumerate(zip(keys, values), start=self.size):
-            for store, new in zip(self.keys, row_keys):
-                store[row, :, :length] = new[0]
-            for store, new in zip(self.values, row_values):
-                store[row, :, :length] = new[0]
-        rows = slice(self.size, self.size + count)
-        return Cache(layers=[_BlockLayer(k, v, rows, length) for k, v in zip(self.keys, self.values)])
-
-    def commit(self, real: torch.Tensor) -> None:
-        """The rows after the last ones in use become the joiners', holding [n, T] columns of which ``real`` are."""
-        count, width = real.shape
-        rows = slice(self.size, self.size + count)
         self.valid[rows] = False
-        self.valid[rows, :width] = real
+        self.valid[rows, :width] = own
         self.lengths[rows] = width
         self.positions[rows] = real.sum(dim=1)
+        self.prefixes[self.size :] = list(prefixes)
         self.size += count
 
     def keep(self, rows: list[int]) -> list[int]:
@@ -123,12 +113,14 @@ class RunningKV:
             to, take = torch.tensor(holes, device=self.valid.device), torch.tensor(movers, device=self.valid.device)
             for store in (*self.keys, *self.values, self.valid, self.lengths, self.positions):
                 store[to] = store[take]
+        self.prefixes = [self.prefixes[row] for row in order]
         self.size = size
         return order
 
-    def step_cache(self) -> tuple[Cache, torch.Tensor, torch.Tensor]:
-        """For one decode step: a cache that writes each row's token in place, the attention mask
-        [B, 1, 1, W] and the new tokens' positions [B, 1]. Call :meth:`advance` after the forward."""
+    def step_cache(self) -> tuple[Cache, torch.Tensor, torch.Tensor, SharedPrefix]:
+        """For one decode step: a cache that writes each row's token in place, the attention mask over the
+        rows' own tokens [B, 1, 1, W], the new tokens' positions [B, 1] and the prefixes the rows read.
+        Call :meth:`advance` after the forward."""
         size = self.size
         columns = self.lengths[:size]
         width = int(columns.max()) + 1
@@ -136,42 +128,17 @@ class RunningKV:
         rows = torch.arange(size, device=columns.device)
         self.valid[rows, columns] = True
         layers = [_InPlaceLayer(k, v, rows, columns, width) for k, v in zip(self.keys, self.values)]
-        return Cache(layers=layers), self.valid[:size, None, None, :width], self.positions[:size, None].clone()
+        scenes: dict[int, tuple[PrefixState, list[int]]] = {}
+        for row, prefix in enumerate(self.prefixes[:size]):
+            scenes.setdefault(id(prefix), (prefix, []))[1].append(row)
+        shared = SharedPrefix([p.keys for p, _ in scenes.values()], [p.values for p, _ in scenes.values()],
+                              [torch.tensor(r, device=columns.device) for _, r in scenes.values()])
+        return (Cache(layers=layers), self.valid[:size, None, None, :width], self.positions[:size, None].clone(),
+                shared)
 
     def advance(self) -> None:
         self.lengths[: self.size] += 1
         self.positions[: self.size] += 1
-
-
-class _BlockLayer(CacheLayerMixin):
-    """One layer for a joiners' question forward: ``update`` writes the questions' keys and values [n, kv_heads,
-    Q, head_dim] after the prefix (columns P … P+Q) of the joiners' rows and returns those rows' first P+Q columns."""
-
-    is_sliding = False
-
-    def __init__(self, keys: torch.Tensor, values: torch.Tensor, rows: slice, length: int) -> None:
-        super().__init__()
-        self.store_keys, self.store_values, self.rows, self.length = keys, values, rows, length
-        self.width = length
-        self.is_initialized = True
-
-    def lazy_initialization(self, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
-        pass
-
-    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, *args, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
-        self.width = self.length + key_states.shape[2]
-        self.store_keys[self.rows, :, self.length : self.width] = key_states
-        self.store_values[self.rows, :, self.length : self.width] = value_states
-        return self.store_keys[self.rows, :, : self.width], self.store_values[self.rows, :, : self.width]
-
-    def get_mask_sizes(self, query_length: int) -> tuple[int, int]:
-        return self.length + query_length, 0
-
-    def get_seq_length(self) -> int:
-        return self.length
-
-    def get_max_length(self) -> int:
-        return -1
 
 
 class _InPlaceLayer(CacheLayerMixin):

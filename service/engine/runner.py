@@ -1,8 +1,9 @@
 """The model runner: executes what the scheduler planned, on the lane thread that owns the work.
 
-Decode keeps the running sequences' KV in one store written in place (:class:`~.kv.RunningKV`); its rows
-follow ``rows``, the running sequences in row order. Joiners run their questions as one batch over
-their scenes' prefixes, and their rows are appended; a sequence that ends frees its row.
+Decode keeps the running sequences' own KV in one store written in place, each scene's prefix read once
+per step (:class:`~.kv.RunningKV`); its rows follow ``rows``, the running sequences in row order. Joiners
+run their questions as one batch over their scenes' prefixes, and their rows are appended; a sequence
+that ends frees its row.
 """
 
 from __future__ import annotations
@@ -53,11 +54,9 @@ class ModelRunner:
         """The joiners' questions in one forward, their rows added to the store: first-token logits [n, V] and
         what the heads say about each question; each answer's context goes on its sequence."""
         prefixes = [s.prefix for s in sequences]
-        cache = self.kv.join_cache([p.keys for p in prefixes], [p.values for p in prefixes],
-                                   max(len(s.question_ids) for s in sequences))
-        _, real, logits, facts = self.model.start_answers(prefixes, [s.question_ids for s in sequences],
-                                                          [plan_seed(s.params) for s in sequences], cache)
-        self.kv.commit(real)
+        cache, real, logits, facts = self.model.start_answers(prefixes, [s.question_ids for s in sequences],
+                                                              [plan_seed(s.params) for s in sequences])
+        self.kv.add(cache, real, prefixes)
         self.rows += sequences
         for row, sequence in enumerate(sequences):
             sequence.context = None if facts.context is None else facts.context[row]
@@ -68,9 +67,10 @@ class ModelRunner:
         """Feed every running sequence its last token; next-token logits [B, V] in ``rows`` order."""
         device = self.model.device
         tokens = torch.tensor([[s.last_token] for s in self.rows], device=device)  # (B, 1)
-        cache, mask, positions = self.kv.step_cache()
+        cache, mask, positions, shared = self.kv.step_cache()
         context = None if self.rows[0].context is None else torch.stack([s.context for s in self.rows])
-        logits = self.model.decode_tokens(tokens, cache, attention_mask=mask, position_ids=positions, context=context)
+        logits = self.model.decode_tokens(tokens, cache, attention_mask=mask, position_ids=positions, context=context,
+                                          shared_prefix=shared)
         self.kv.advance()
         return logits
 

@@ -148,7 +148,8 @@ def test_a_dead_worker_fails_everything_in_flight_at_once(make_engine):
     def broken_heads(items):
         raise RuntimeError("bug in the heads bookkeeping")
 
-    engine._run_heads = broken_heads  # outside the per-batch try: the loop itself dies
+    # Outside the per-batch try: the loop itself dies.
+    engine._run_occupancy = engine._run_trajectories = broken_heads
 
     async def main():
         work = [engine.occupancy(ready), engine.trajectory(ready), engine.prefix(fresh), engine.answer(ready, QUESTIONS[0])]

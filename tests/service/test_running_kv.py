@@ -1,70 +1,91 @@
-"""The running sequences' KV store alone: rows written in place, pads masked, one row moved when one leaves."""
+"""The running sequences' KV store alone: rows written in place, pads masked, prefixes shared, one row moved
+when one leaves."""
 
 from __future__ import annotations
 
 import torch
 from transformers import DynamicCache
 
+from drivepi.model.drivepi import PrefixState
 from drivepi.service.engine.kv import RunningKV
 
-LAYERS, HEADS, DIM = 2, 2, 4
+LAYERS, HEADS, DIM, PREFIX = 2, 2, 4, 3
 
 
-def joiners_cache(lengths: list[int], width: int, fill: float) -> tuple[DynamicCache, torch.Tensor]:
-    """n right-padded rows of ``width`` columns; row r's real tokens hold fill + r, its pads -1."""
-    keys = torch.full((len(lengths), HEADS, width, DIM), -1.0)
-    for row, length in enumerate(lengths):
-        keys[row, :, :length] = fill + row
-    real = torch.arange(width)[None] < torch.tensor(lengths)[:, None]
+def scene_prefix(fill: float) -> PrefixState:
+    kv = [torch.full((1, HEADS, PREFIX, DIM), fill) for _ in range(LAYERS)]
+    zero = torch.zeros(1)
+    return PrefixState(kv, [k * 10 for k in kv], torch.zeros(1, 1, 1), torch.zeros(1, 5), zero.bool(), zero.long())
+
+
+def joiners(prefixes: list[PrefixState], lengths: list[int], fill: float) -> tuple[DynamicCache, torch.Tensor]:
+    """A joiners' cache over ``prefixes``: right-padded questions, row r's tokens fill + r, its pads -1."""
+    width = max(lengths)
+    rows = []
+    for row, (prefix, length) in enumerate(zip(prefixes, lengths)):
+        own = torch.full((1, HEADS, width, DIM), -1.0)
+        own[:, :, :length] = fill + row
+        rows.append(torch.cat([prefix.keys[0], own], dim=2))
+    keys = torch.cat(rows)
+    real = torch.arange(PREFIX + width)[None] < PREFIX + torch.tensor(lengths)[:, None]
     return DynamicCache(ddp_cache_data=[(keys.clone(), keys.clone() * 10) for _ in range(LAYERS)]), real
 
 
-def decode_step(kv: RunningKV, value: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """One step writing ``value`` for every row; the keys the attention sees and the mask."""
-    cache, mask, positions = kv.step_cache()
+def decode_step(kv: RunningKV, value: float):
+    """One step writing ``value`` for every row: the keys attention sees, the mask, positions and prefixes."""
+    cache, mask, positions, shared = kv.step_cache()
     new = torch.full((kv.size, HEADS, 1, DIM), value)
     seen = [cache.update(new, new * 10, layer)[0] for layer in range(LAYERS)][0]
     kv.advance()
-    return seen, mask, positions
+    return seen, mask, positions, shared
 
 
-def test_a_step_writes_each_row_at_its_own_length_in_place_and_masks_the_pads():
+def test_a_step_writes_each_row_at_its_own_length_in_place_masks_pads_and_shares_prefixes():
     kv = RunningKV()
-    kv.add(*joiners_cache([3, 5], width=5, fill=1.0))
+    a, b = scene_prefix(0.5), scene_prefix(0.25)
+    kv.add(*joiners([a, b, a], [3, 5, 4], fill=1.0), [a, b, a])
     storage = kv.keys[0].data_ptr()
-    seen, mask, positions = decode_step(kv, 7.0)
+    seen, mask, positions, shared = decode_step(kv, 7.0)
     assert kv.keys[0].data_ptr() == storage  # no copy of the store
-    assert positions[:, 0].tolist() == [3, 5]  # real tokens so far: the pads do not count
-    assert seen.shape == (2, HEADS, 6, DIM)
+    assert positions[:, 0].tolist() == [PREFIX + 3, PREFIX + 5, PREFIX + 4]  # real tokens: the pads do not count
+    # The rows hold their own tokens only (the prefixes stay with the scenes), the new one at their own length.
+    assert seen.shape == (3, HEADS, 6, DIM)
     assert seen[0, 0, :, 0].tolist() == [1, 1, 1, -1, -1, 7] and seen[1, 0, :, 0].tolist() == [2, 2, 2, 2, 2, 7]
-    assert mask[:, 0, 0].tolist() == [[True, True, True, False, False, True], [True] * 6]
+    assert mask[:, 0, 0].tolist()[0] == [True, True, True, False, False, True]
     assert kv.values[1][0, 0, 5, 0] == 70.0  # every layer, keys and values
+    # Each scene's prefix once, with the rows that read it; not copied.
+    assert [r.tolist() for r in shared.rows] == [[0, 2], [1]]
+    assert shared.keys[0][0] is a.keys[0] and shared.values[1][1] is b.values[1]
 
 
 def test_joining_and_leaving_move_single_rows_and_keep_the_others():
     kv = RunningKV()
-    kv.add(*joiners_cache([2, 2, 2], width=2, fill=1.0))  # rows hold 1, 2, 3
+    a, b = scene_prefix(0.5), scene_prefix(0.25)
+    kv.add(*joiners([a, a, b], [2, 2, 2], fill=1.0), [a, a, b])  # rows hold 1, 2, 3
     decode_step(kv, 9.0)
-    kv.add(*joiners_cache([4], width=4, fill=5.0))  # a longer joiner: row 3 holds 5
+    kv.add(*joiners([b], [4], fill=5.0), [b])  # a longer joiner: row 3 holds 5
     assert kv.lengths[: kv.size].tolist() == [3, 3, 3, 4]
     order = kv.keep([1, 2, 3])  # row 0 leaves: the last row takes its place
-    assert order == [3, 1, 2] and kv.size == 3
+    assert order == [3, 1, 2] and kv.size == 3 and kv.prefixes == [b, a, b]
     assert [kv.keys[0][row, 0, 0, 0].item() for row in range(3)] == [5.0, 2.0, 3.0]
-    assert kv.lengths[:3].tolist() == [4, 3, 3] and kv.positions[:3].tolist() == [4, 3, 3]
-    seen, mask, _ = decode_step(kv, 8.0)
+    assert kv.lengths[:3].tolist() == [4, 3, 3] and kv.positions[:3].tolist() == [PREFIX + 4, PREFIX + 3, PREFIX + 3]
+    seen, mask, _, shared = decode_step(kv, 8.0)
     assert seen[0, 0, :, 0].tolist() == [5, 5, 5, 5, 8] and seen[1, 0, :, 0].tolist()[:4] == [2, 2, 9, 8]
     assert mask[1, 0, 0].tolist() == [True, True, True, True, False]
+    assert [r.tolist() for r in shared.rows] == [[0, 2], [1]]
     assert kv.keep([]) == [] and kv.size == 0 and kv.nbytes == 0  # an idle engine holds no KV
 
 
 def test_the_store_grows_by_rows_and_column_blocks_keeping_its_contents():
     kv = RunningKV()
-    kv.add(*joiners_cache([RunningKV.column_block - 1], width=RunningKV.column_block - 1, fill=1.0))
+    a = scene_prefix(0.5)
+    long = RunningKV.column_block - 1
+    kv.add(*joiners([a], [long], fill=1.0), [a])
     for _ in range(3):
         decode_step(kv, 2.0)  # past the first block of columns
     for _ in range(5):
-        kv.add(*joiners_cache([1], width=1, fill=3.0))  # past the first rows
+        kv.add(*joiners([a], [1], fill=3.0), [a])  # past the first rows
     assert kv.valid.shape[0] >= 6 and kv.valid.shape[1] == 2 * RunningKV.column_block
     row = kv.keys[0][0, 0, :, 0]
-    assert (row[: RunningKV.column_block - 1] == 1).all() and (row[RunningKV.column_block - 1 : RunningKV.column_block + 2] == 2).all()
-    assert kv.lengths[: kv.size].tolist() == [RunningKV.column_block + 2] + [1] * 5
+    assert (row[:long] == 1).all() and (row[long : long + 3] == 2).all()
+    assert kv.lengths[: kv.size].tolist() == [long + 3] + [1] * 5
