@@ -354,8 +354,9 @@ class DrivePI(PreTrainedModel):
     def read_voxels(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor) -> VoxelReadout:
         """The occupancy and flow heads at ``voxels`` [N, 3] of scenes ``scenes`` [N]: what their routes return there."""
         n = torch.arange(len(voxels), device=voxels.device)
-        logits = self.heads["occupancy"].at(inputs.voxel_features, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
-        flow = self.heads["flow"].at(inputs.voxel_features, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
+        occupancy, flow_head = self.heads["occupancy"], self.heads["flow"]
+        logits = occupancy.at(occupancy.source(inputs), scenes, voxels[:, :2])[n, voxels[:, 2]].float()
+        flow = flow_head.at(flow_head.source(inputs), scenes, voxels[:, :2])[n, voxels[:, 2]].float()
         label = logits.argmax(dim=-1)
         label[in_ego_clearance(voxels, tuple(self.config.occupancy_grid))] = FREE_LABEL
         return VoxelReadout(logits.softmax(dim=-1), label, flow * (label != FREE_LABEL)[:, None])

@@ -49,8 +49,8 @@ def in_ego_clearance(voxels: torch.Tensor, grid: tuple[int, int, int]) -> torch.
 class HeadInputs:
     """What every dense head reads: F_out [B, C, X, Y] and the ego status and command of the B scenes.
 
-    ``dense`` is the dense neck's map (:class:`DenseNeck`, when the model has one): what the occupancy and
-    flow heads read instead of F_out. The planner reads F_out.
+    ``dense`` is the dense neck's map (:class:`DenseNeck`, when the model has one): what the occupancy head
+    reads instead of F_out (``ColumnHead.reads_neck``). The flow head and the planner read F_out.
     """
 
     features: torch.Tensor
@@ -61,7 +61,7 @@ class HeadInputs:
 
     @property
     def voxel_features(self) -> torch.Tensor:
-        """The map the occupancy and flow heads read."""
+        """The dense neck's map, or F_out without a neck."""
         return self.features if self.dense is None else self.dense
 
 
@@ -97,6 +97,7 @@ class ColumnHead(DenseHead):
     """
 
     window = 2  # cells each side of the pixel's cell: covers the 3×3 conv's reach after bilinear ×2
+    reads_neck = True  # the dense neck's map (HeadInputs.voxel_features), else F_out itself
 
     def __init__(self, config: DrivePIConfig, channels: int) -> None:
         super().__init__()
@@ -110,8 +111,12 @@ class ColumnHead(DenseHead):
         """The per-pixel MLP C → Z·channels (named as each head's checkpoints name it)."""
         raise NotImplementedError
 
+    def source(self, inputs: HeadInputs) -> torch.Tensor:
+        """The map this head reads: the dense neck's, or F_out for a head that does not read the neck."""
+        return inputs.voxel_features if self.reads_neck else inputs.features
+
     def forward(self, inputs: HeadInputs) -> torch.Tensor:
-        x = self.final_conv(self.upsample(inputs.voxel_features)).permute(0, 2, 3, 1)  # (B, X, Y, C)
+        x = self.final_conv(self.upsample(self.source(inputs))).permute(0, 2, 3, 1)  # (B, X, Y, C)
         b, gx, gy, _ = x.shape
         return self.columns(x).view(b, gx, gy, self.z, self.channels)  # (B, X, Y, Z, channels)
 
@@ -166,7 +171,13 @@ class OccupancyHead(ColumnHead):
 
 
 class FlowHead(ColumnHead):
-    """Per-voxel (vx, vy): an MLP on the same upsampled features, channel-to-height like the occupancy head."""
+    """Per-voxel (vx, vy): an MLP on the same upsampled features, channel-to-height like the occupancy head.
+
+    It reads F_out, not the dense neck: trained on the neck (heads stage, docs/training.md run 12) it learned
+    to move parked cars — static voxels weigh 0.01 in its loss — and held-out mAVE went 2.92 → 4.36.
+    """
+
+    reads_neck = False
 
     def __init__(self, config: DrivePIConfig) -> None:
         super().__init__(config, 2)
@@ -216,12 +227,12 @@ class NeckBlock(nn.Module):
 
 
 class DenseNeck(nn.Module):
-    """A BEV backbone between F_out and the occupancy and flow heads (the role FlashOcc's BEV encoder plays).
+    """A BEV backbone between F_out and the occupancy head (the role FlashOcc's BEV encoder plays).
 
-    The heads alone see a 3×3 window of F_out, where the tiny LLM's tokens are coarse; the neck reads F_out
-    and the encoder's F_bev together through dilated residual blocks (dilations 1, 2, 4, 8: a ~60-cell view,
-    enough to see where a moving object's older LiDAR returns lie). It starts as the identity on F_out, so
-    a model trained without it loads with it and predicts exactly what it did.
+    The head alone sees a 3×3 window of F_out, where the tiny LLM's tokens are coarse; the neck reads F_out
+    and the encoder's F_bev together through dilated residual blocks (dilations 1, 2, 4, 8: a ~60-cell view).
+    It starts as the identity on F_out, so a model trained without it loads with it and predicts exactly
+    what it did.
     """
 
     dilations = (1, 2, 4, 8)

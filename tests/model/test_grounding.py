@@ -40,7 +40,7 @@ def test_heads_at_a_few_voxels_equal_the_whole_map(model, two_scenes):
     for name in ("occupancy", "flow"):
         head = model.heads[name]
         full = head(inputs)[scenes, voxels[:, 0], voxels[:, 1]]  # (N, Z, channels)
-        assert torch.allclose(head.at(inputs.features, scenes, voxels[:, :2]), full, atol=1e-4, rtol=1e-4), name
+        assert torch.allclose(head.at(head.source(inputs), scenes, voxels[:, :2]), full, atol=1e-4, rtol=1e-4), name
     labels, flow = model.dense_heads(two_scenes)
     readout = model.read_voxels(inputs, scenes, voxels)
     index = (scenes, *voxels.T)
