@@ -41,6 +41,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                        help="the text stage: weight of the heads' own answers against the truth's")
     train.add_argument("--heads-scenes", type=int, default=1200, help="the heads stage: scenes in its prefix cache")
     train.add_argument("--heads-batch-size", type=int, default=4, help="the heads stage: cached scenes per step")
+    train.add_argument("--heads-parts", default="neck,occupancy,flow",
+                       help="the heads stage: what it trains, some of neck, occupancy, flow")
     train.add_argument("--plan-scenes", type=int, default=1200, help="the plan stage: scenes in its prefix cache")
     train.add_argument("--plan-batch-size", type=int, default=16, help="the plan stage: cached scenes per step")
     train.add_argument("--checkpoint-every", type=int, default=25, help="steps between checkpoints")
@@ -164,7 +166,8 @@ def run_train(args: argparse.Namespace) -> None:
                              loader_workers=args.loader_workers, text_scenes=args.text_scenes,
                              text_batch_size=args.text_batch_size, plan_scenes=args.plan_scenes,
                              plan_batch_size=args.plan_batch_size, heads_scenes=args.heads_scenes,
-                             heads_batch_size=args.heads_batch_size, consistency_weight=args.consistency, data=args.data)
+                             heads_batch_size=args.heads_batch_size, heads_parts=args.heads_parts.split(","),
+                             consistency_weight=args.consistency, data=args.data)
         trainer = Trainer(config)
     except ValueError as error:
         raise SystemExit(str(error)) from None

@@ -112,8 +112,13 @@ class DrivePIConfig(PreTrainedConfig):
     text_adapter_rank: int = 0
     # The planner's condition also reads a coarse 5×5 grid of the scene map (heads.SpatialCondition).
     use_spatial_plan: bool = False
-    # Residual dilated conv blocks between F_out (+ F_bev) and the occupancy and flow heads (heads.DenseNeck).
+    # Residual dilated conv blocks between F_out (+ F_bev) and the occupancy head (heads.DenseNeck).
     dense_neck_blocks: int = 0
+    # The flow loss's weight on occupied voxels that do not move (moving ones weigh 1): too low, and the
+    # head learns that cars move and moves the parked ones too.
+    flow_static_weight: float = 0.01
+    # The flow head reads the dense neck's map too (else F_out).
+    flow_reads_neck: bool = False
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50

@@ -525,7 +525,8 @@ class DrivePI(PreTrainedModel):
 
     def forward(self, scenes: SceneBatch | PrefixState, text_ids: torch.Tensor | Sequence[torch.Tensor] | None = None,
                 answer_slots: torch.Tensor | Sequence[torch.Tensor] | None = None, targets: DenseTargets | None = None,
-                detach_dense: bool = False, noise: torch.Tensor | None = None) -> DrivePIOutput:
+                detach_dense: bool = False, noise: torch.Tensor | None = None,
+                loss_heads: Sequence[str] | None = None) -> DrivePIOutput:
         """The training forward: what serving runs (prefix, heads, question rows over the prefix's cache), in one call.
 
         ``scenes`` is a batch of B scenes, or their cached :class:`PrefixState` (the text stage: the
@@ -533,7 +534,8 @@ class DrivePI(PreTrainedModel):
         question + answer rows per scene (scene by scene) with their ``answer_slots`` [B·K] — or a list of
         such groups, each run over its own copy of the prefix's cache (so short answers are not padded to a
         caption's length, and one call stays one forward for DistributedDataParallel). ``targets`` add the
-        dense heads' loss terms; ``detach_dense`` stops them at the LLM's output. ``noise`` [B, 1, 6, 2] is
+        dense heads' loss terms (of the heads named in ``loss_heads``; None: all); ``detach_dense`` stops them
+        at the LLM's output. ``noise`` [B, 1, 6, 2] is
         the action head's noise for the rows' plans.
         """
         groups = [] if text_ids is None else [text_ids] if isinstance(text_ids, torch.Tensor) else list(text_ids)
@@ -552,8 +554,9 @@ class DrivePI(PreTrainedModel):
         inputs = HeadInputs(features, scenes.ego, scenes.ego_mask, scenes.command, dense)
         output = DrivePIOutput(features)
         if targets is not None:
-            for head in self.heads.values():
-                output.losses.update(head.loss(inputs, targets))
+            for name, head in self.heads.items():
+                if loss_heads is None or name in loss_heads:
+                    output.losses.update(head.loss(inputs, targets))
         text_inputs = HeadInputs(features.detach(), scenes.ego, scenes.ego_mask, scenes.command,
                                  None if dense is None else dense.detach())
         for ids, group_slots in zip(groups, slots * len(groups) if len(slots) == 1 else slots):

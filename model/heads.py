@@ -173,15 +173,15 @@ class OccupancyHead(ColumnHead):
 class FlowHead(ColumnHead):
     """Per-voxel (vx, vy): an MLP on the same upsampled features, channel-to-height like the occupancy head.
 
-    It reads F_out, not the dense neck: trained on the neck (heads stage, docs/training.md run 12) it learned
-    to move parked cars — static voxels weigh 0.01 in its loss — and held-out mAVE went 2.92 → 4.36.
+    It reads F_out unless ``flow_reads_neck``: trained on the neck with static voxels at 0.01 in its loss
+    (docs/training.md, run 12) it learned to move parked cars, and held-out mAVE went 2.92 → 4.36.
     """
-
-    reads_neck = False
 
     def __init__(self, config: DrivePIConfig) -> None:
         super().__init__(config, 2)
         c = config.bev_channels
+        self.static_weight = config.flow_static_weight
+        self.reads_neck = config.flow_reads_neck
         self.mlp = nn.Sequential(nn.Linear(c, 2 * c), nn.SiLU(), nn.Linear(2 * c, self.z * self.channels))
 
     @property
@@ -189,12 +189,12 @@ class FlowHead(ColumnHead):
         return self.mlp
 
     def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
-        """L1 weighted 1.0 on dynamic and 0.01 on static occupied voxels (free ignored), plus 1 − cos of the
-        direction on moving ones: the L1 alone let the speed come out right with the heading wrong."""
+        """L1 weighted 1.0 on dynamic and ``flow_static_weight`` on static occupied voxels (free ignored), plus
+        1 − cos of the direction on moving ones: the L1 alone let the speed come out right with the heading wrong."""
         if targets.flow is None or targets.labels is None:
             return {}
         raw, labels = self(inputs), targets.labels.long()
-        magnitude = losses.flow_loss(raw, targets.flow, labels)
+        magnitude = losses.flow_loss(raw, targets.flow, labels, static_weight=self.static_weight)
         direction = losses.flow_direction_loss(raw, targets.flow, labels)
         return {"flow": magnitude + direction, "flow/l1": magnitude, "flow/direction": direction}
 

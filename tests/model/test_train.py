@@ -318,3 +318,31 @@ def test_the_plan_stage_trains_the_planner_alone_from_cached_prefixes(prefix_cac
     after = model.run_heads(state, seed=0)
     assert torch.equal(before.occupancy, after.occupancy) and not torch.equal(before.trajectory, after.trajectory)
     assert history[-1] < history[0]
+
+
+def test_the_heads_stage_trains_the_dense_heads_alone_from_the_stored_truth(prefix_cache, small_checkpoint):
+    from drivepi.model.dataset import world_truth
+    from drivepi.model.heads import DenseTargets
+
+    prefix_cache.build_truth(seed=1, count=2, workers=0)
+    labels, flow = prefix_cache.load_truth(1)
+    truth_labels, truth_flow = world_truth(1, 1)
+    assert torch.equal(labels, truth_labels) and torch.equal(flow, truth_flow)  # round-trips, flow stored sparse
+    model = load_model(small_checkpoint).train()
+    assert model.dense_neck is not None
+    flow_only = {id(p) for p in trainable_parameters(model, "heads", ["flow"])}
+    assert flow_only == {id(p) for p in model.heads["flow"].parameters()}
+    optimizer = torch.optim.AdamW(trainable_parameters(model, "heads"), lr=1e-3)
+    state = prefix_cache.load(1, torch.device("cpu"))
+    before = model.run_heads(state, seed=0)
+    terms = model(state, targets=DenseTargets(labels[None], flow[None], None)).losses
+    assert {"occ", "flow", "flow/direction"} <= set(terms) and "action" not in terms
+    optimizer.zero_grad()
+    (terms["occ"] + terms["flow"]).backward()
+    optimizer.step()
+    assert has_grad(model.dense_neck) and has_grad(model.heads["occupancy"]) and not has_grad(model.heads["action"])
+    assert not has_grad(model.llm) and not has_grad(model.encoder)
+    after = model.run_heads(state.select(0), seed=0)
+    assert torch.equal(before.trajectory, after.trajectory)  # the planner reads F_out, which did not change
+    with pytest.raises(ValueError, match="heads_parts"):
+        TrainConfig(heads_parts=["lidar"])
