@@ -183,7 +183,7 @@ def generate(model: DrivePI, prefix: PrefixState, question: str, params: Samplin
              on_token: Callable[[int, str], None] | None = None) -> GenerationResult:
     """The reference one-sequence generator: continues from a copy of one scene's prefix KV.
 
-    The batching engine must give the same tokens for the same request (tests/service/test_engine.py).
+    The batching engine must give the same tokens for the same request (tests/service/test_engine_answers.py).
     """
     if prefix.batch_size != 1:
         raise ValueError("generate() takes the prefix of a single scene; see PrefixState.select")

@@ -1,7 +1,7 @@
 """Fault injection: a failing batch fails only its own requests, one bad sequence only itself, and a dead
 worker fails everything in flight at once and turns ``/livez`` and ``/readyz`` to 503.
 
-tests/service/test_engine.py already fails the first prefill / a decode step of three / one dense-heads
+tests/service/test_engine_faults.py already fails the first prefill / a decode step of three / one dense-heads
 call; here the fault hits a chosen batch in the middle of continuous traffic, and the test checks exactly
 which requests shared that batch.
 """
