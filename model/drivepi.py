@@ -484,15 +484,13 @@ class DrivePI(PreTrainedModel):
 
     @torch.no_grad()
     def start_answers(self, prefixes: Sequence[PrefixState], questions: Sequence[Sequence[int]],
-                      plan_seeds: Sequence[int | None], cache: Cache | None = None,
-                      ) -> tuple[Cache, torch.Tensor, torch.Tensor, HeadFacts]:
+                      plan_seeds: Sequence[int | None]) -> tuple[DynamicCache, torch.Tensor, torch.Tensor, HeadFacts]:
         """Several questions' forwards in one batch, each over its own single-scene prefix (all prefixes have the
         same length): the rows' KV cache, which of its columns are real tokens [R, T] (each question is
         right-padded to the longest), first-token logits [R, V] and the rows' head facts.
 
-        ``cache`` holds the rows' prefix KV already (the engine's store, written in place); None: a new cache
-        of the prefixes. Row r equals :meth:`start_answer` of ``prefixes[r]``, ``questions[r]`` and
-        ``plan_seeds[r]``. The heads run once per distinct (scene, seed): most questions on one scene share
+        The cache holds copies of the prefixes, the questions after them. Row r equals :meth:`start_answer` of
+        ``prefixes[r]``, ``questions[r]`` and ``plan_seeds[r]``. The heads run once per distinct (scene, seed): most questions on one scene share
         its readout maps and its plan.
         """
         count, device = len(questions), self.device
@@ -500,10 +498,9 @@ class DrivePI(PreTrainedModel):
         pad = self.tokenizer.pad_token_id
         ids = torch.tensor([list(q) + [pad] * (longest - len(q)) for q in questions], device=device)
         lengths = torch.tensor([len(q) for q in questions], device=device)
-        if cache is None:
-            layers = range(len(prefixes[0].keys))
-            cache = DynamicCache(ddp_cache_data=[(torch.cat([p.keys[i] for p in prefixes]),
-                                                  torch.cat([p.values[i] for p in prefixes])) for i in layers])
+        layers = range(len(prefixes[0].keys))
+        cache = DynamicCache(ddp_cache_data=[(torch.cat([p.keys[i] for p in prefixes]),
+                                              torch.cat([p.values[i] for p in prefixes])) for i in layers])
         # A seedless row draws its own plan noise, so it shares its heads' run with no one.
         keys = [(id(p), seed if seed is not None else ("row", row)) for row, (p, seed) in enumerate(zip(prefixes, plan_seeds))]
         entries = list(dict.fromkeys(keys))

@@ -323,3 +323,21 @@ def test_feature_grounding_adds_f_out_of_the_written_voxels_cell():
         net.text_embeddings(ids)
     # A question without a position needs no scene (so decode steps skip the BEV decoder).
     net.text_embeddings(torch.tensor([net.layout.question_ids(QUESTION)]))
+
+
+def test_start_answers_batches_questions_over_their_own_prefixes_as_start_answer_does(model, scenes):
+    """Joiners in one forward: each row's first-token logits and head facts are its own start_answer's."""
+    prefixes = [encode(model, scenes[i : i + 1]) for i in (0, 1)]
+    questions = [model.layout.question_ids(q) for q in (
+        prompts.ACTION_QUESTION, prompts.STATUS_QUESTION.format(pos=prompts.format_position(120, 87, 5)),
+        prompts.TRAJECTORY_QUESTION)]
+    rows = [(prefixes[0], questions[0], 0), (prefixes[1], questions[1], 0), (prefixes[0], questions[2], 7)]
+    cache, real, logits, facts = model.start_answers(*map(list, zip(*rows)))
+    assert real.sum(dim=1).tolist() == [prefixes[0].length + len(q) for _, q, _ in rows]
+    assert cache.layers[0].keys.shape[2] == prefixes[0].length + max(map(len, questions))
+    for row, (prefix, question, seed) in enumerate(rows):
+        alone, alone_facts = model.start_answer(prefix, question, prefix.cache(), seed)
+        finite = torch.isfinite(alone)
+        torch.testing.assert_close(logits[row][finite], alone[finite], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(facts.plan[row], alone_facts.plan[0])
+        assert facts.row(row).label == alone_facts.row(0).label
