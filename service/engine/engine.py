@@ -72,6 +72,7 @@ class _SafeObserver:
             except Exception:  # a metrics bug must not break serving
                 log.exception("observer hook %s failed", name)
 
+        setattr(self, name, call)  # kept: hooks run per token, so the wrapper is built once per hook
         return call
 
 
