@@ -121,16 +121,27 @@ INFO = "dataset.json"
 BATCH_FIELDS = ("points", "intrinsics", "cam_to_ego", "camera_mask", "ego", "ego_mask", "command")
 
 
+def truth_tensors(labels: torch.Tensor, flow: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Labels [X, Y, Z] and flow [X, Y, Z, 2] as stored: the flow only where it moves."""
+    moving = flow.abs().sum(dim=-1).flatten().nonzero().flatten()
+    return {"labels": labels, "flow_index": moving.to(torch.int32), "flow_values": flow.reshape(-1, 2)[moving]}
+
+
+def truth_from_tensors(labels: torch.Tensor, flow_index: torch.Tensor,
+                       flow_values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inverse of :func:`truth_tensors`: labels and the dense float32 flow."""
+    flow = torch.zeros(labels.numel(), 2, dtype=torch.float32)
+    flow[flow_index.long()] = flow_values
+    return labels, flow.view(*labels.shape, 2)
+
+
 def sample_tensors(sample: Sample, prefix: str) -> dict[str, torch.Tensor]:
     """One sample as named tensors (images are uint8 already), the flow only where it moves."""
     batch = sample.batch
     tensors = {f"{prefix}.{name}": getattr(batch, name)[0] if name != "points" else batch.points
                for name in BATCH_FIELDS}
     tensors[f"{prefix}.images"] = batch.images[0]
-    tensors[f"{prefix}.labels"] = sample.labels
-    moving = sample.flow.abs().sum(dim=-1).flatten().nonzero().flatten()
-    tensors[f"{prefix}.flow_index"] = moving.to(torch.int32)
-    tensors[f"{prefix}.flow_values"] = sample.flow.reshape(-1, 2)[moving]
+    tensors.update({f"{prefix}.{name}": t for name, t in truth_tensors(sample.labels, sample.flow).items()})
     tensors[f"{prefix}.steps"] = sample.steps
     return {name: t.contiguous() for name, t in tensors.items()}
 
@@ -145,10 +156,8 @@ def sample_from_tensors(tensors: dict[str, torch.Tensor], prefix: str, qa: list[
         images=get("images")[None],
         **{name: get(name)[None] for name in BATCH_FIELDS if name != "points"},
     )
-    labels = get("labels")
-    flow = torch.zeros(labels.numel(), 2, dtype=torch.float32)
-    flow[get("flow_index").long()] = get("flow_values")
-    return Sample(batch, labels, flow.view(*labels.shape, 2), get("steps"), qa)
+    labels, flow = truth_from_tensors(get("labels"), get("flow_index"), get("flow_values"))
+    return Sample(batch, labels, flow, get("steps"), qa)
 
 
 def shard_path(directory: Path, shard: int) -> Path:

@@ -490,8 +490,8 @@ class DrivePI(PreTrainedModel):
         right-padded to the longest), first-token logits [R, V] and the rows' head facts.
 
         The cache holds copies of the prefixes, the questions after them. Row r equals :meth:`start_answer` of
-        ``prefixes[r]``, ``questions[r]`` and ``plan_seeds[r]``. The heads run once per distinct (scene, seed): most questions on one scene share
-        its readout maps and its plan.
+        ``prefixes[r]``, ``questions[r]`` and ``plan_seeds[r]``. The heads run once per distinct (scene, seed):
+        most questions on one scene share its readout maps and its plan.
         """
         count, device = len(questions), self.device
         longest = max(len(q) for q in questions)

@@ -43,7 +43,16 @@ from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS
 from . import prompts
 from .checkpoint import DEFAULT_DIR, build_model, load_model
 from .config import DrivePIConfig
-from .dataset import Sample, SceneIndices, ShardStream, TruthIndices, WorldStream, dataset_config_matches
+from .dataset import (
+    Sample,
+    SceneIndices,
+    ShardStream,
+    TruthIndices,
+    WorldStream,
+    dataset_config_matches,
+    truth_from_tensors,
+    truth_tensors,
+)
 from .drivepi import DrivePI, DrivePIOutput, PrefixState, TextOutput, row_scenes
 from .grounding import NEARBY_CUE, plan_action
 from .heads import DenseTargets
@@ -315,10 +324,8 @@ class PrefixCache:
         loader = DataLoader(TruthIndices(seed, missing), batch_size=None, num_workers=workers,
                             prefetch_factor=2 if workers else None)
         for done, (index, labels, flow) in enumerate(loader, 1):
-            moving = flow.abs().sum(dim=-1).flatten().nonzero().flatten()
             partial = self.truth_path(index).with_suffix(".partial")
-            save_file({"labels": labels, "flow_index": moving.to(torch.int32),
-                       "flow_values": flow.reshape(-1, 2)[moving].contiguous()}, str(partial))
+            save_file({name: t.contiguous() for name, t in truth_tensors(labels, flow).items()}, str(partial))
             partial.rename(self.truth_path(index))
             print(f"\rtruth cache: {done}/{len(missing)} scenes", end="", file=sys.stderr, flush=True)
         if missing:
@@ -327,10 +334,7 @@ class PrefixCache:
 
     def load_truth(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         """A scene's labels uint8 [X, Y, Z] and flow float32 [X, Y, Z, 2]."""
-        t = load_file(str(self.truth_path(index)))
-        flow = torch.zeros(t["labels"].numel(), 2)
-        flow[t["flow_index"].long()] = t["flow_values"]
-        return t["labels"], flow.view(*t["labels"].shape, 2)
+        return truth_from_tensors(**load_file(str(self.truth_path(index))))
 
     def load_records(self, index: int) -> tuple[list[dict], list[list[float]]]:
         """A scene's QA records (captions ending as its heads describe it) and its true per-step displacements."""

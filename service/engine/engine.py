@@ -382,14 +382,16 @@ class Engine:
         self.observer.on_batch("trajectory", len(items), time.monotonic() - started)
 
     def _join(self, joiners: list[Sequence]) -> None:
+        self._join_batch(joiners, self._started("decode", joiners))
+
+    def _join_batch(self, joiners: list[Sequence], started: float) -> None:
         """The joiners' questions in one batch; if it fails, each alone, so only a bad one fails."""
-        started = self._started("decode", joiners)
         try:
             logits, facts = self.runner.join(joiners)
         except Exception as exc:
             if len(joiners) > 1:
                 for sequence in joiners:
-                    self._join([sequence])
+                    self._join_batch([sequence], started)
                 return
             log.exception("question prefill failed")
             joiners[0].fail(BatchFailed(f"question prefill failed: {exc}"))

@@ -37,7 +37,6 @@ class RunningKV:
         self.valid = torch.zeros(0, 0, dtype=torch.bool)  # [rows, columns]: a real token sits there
         self.lengths = torch.zeros(0, dtype=torch.long)  # [rows]: columns used (real or pad)
         self.positions = torch.zeros(0, dtype=torch.long)  # [rows]: real tokens with the prefix, the next position
-        self.prefixes: list[PrefixState] = []  # [rows]: the scene prefix each row follows
         self.size = 0  # rows in use
 
     def __len__(self) -> int:
@@ -74,24 +73,22 @@ class RunningKV:
         self.lengths = torch.cat([self.lengths, self.lengths.new_zeros(new_rows - have_rows)]).to(device)
         self.positions = torch.cat([self.positions, self.positions.new_zeros(new_rows - have_rows)]).to(device)
 
-    def add(self, cache: DynamicCache, real: torch.Tensor, prefixes: list[PrefixState]) -> None:
-        """Append rows from a joiners' cache [n, kv_heads, P + T, head_dim] per layer over ``prefixes`` (one per
-        row, all P long), with which columns are real [n, P + T]: the rows keep the T columns after the prefix."""
-        start = prefixes[0].length
-        own = real[:, start:]
+    def add(self, cache: DynamicCache, real: torch.Tensor, prefix_length: int) -> None:
+        """Append rows from a joiners' cache [n, kv_heads, P + T, head_dim] per layer over their prefixes (all
+        ``prefix_length`` P long), with which columns are real [n, P + T]: the rows keep the T columns after P."""
+        own = real[:, prefix_length:]
         count, width = own.shape
-        keys = [layer.keys[:, :, start:] for layer in cache.layers]
+        keys = [layer.keys[:, :, prefix_length:] for layer in cache.layers]
         self._reserve(self.size + count, width + 1, like=keys)
         rows = slice(self.size, self.size + count)
         for store, new in zip(self.keys, keys):
             store[rows, :, :width] = new
-        for store, new in zip(self.values, (layer.values[:, :, start:] for layer in cache.layers)):
+        for store, new in zip(self.values, (layer.values[:, :, prefix_length:] for layer in cache.layers)):
             store[rows, :, :width] = new
         self.valid[rows] = False
         self.valid[rows, :width] = own
         self.lengths[rows] = width
         self.positions[rows] = real.sum(dim=1)
-        self.prefixes[self.size :] = list(prefixes)
         self.size += count
 
     def keep(self, rows: list[int]) -> list[int]:
@@ -113,14 +110,14 @@ class RunningKV:
             to, take = torch.tensor(holes, device=self.valid.device), torch.tensor(movers, device=self.valid.device)
             for store in (*self.keys, *self.values, self.valid, self.lengths, self.positions):
                 store[to] = store[take]
-        self.prefixes = [self.prefixes[row] for row in order]
         self.size = size
         return order
 
-    def step_cache(self) -> tuple[Cache, torch.Tensor, torch.Tensor, SharedPrefix]:
-        """For one decode step: a cache that writes each row's token in place, the attention mask over the
-        rows' own tokens [B, 1, 1, W], the new tokens' positions [B, 1] and the prefixes the rows read.
-        Call :meth:`advance` after the forward."""
+    def step_cache(self, prefixes: list[PrefixState]) -> tuple[Cache, torch.Tensor, torch.Tensor, SharedPrefix]:
+        """For one decode step over rows whose scene prefixes are ``prefixes`` (one per row, in row order): a
+        cache that writes each row's token in place, the attention mask over the rows' own tokens [B, 1, 1, W],
+        the new tokens' positions [B, 1] and the prefixes the rows read, each once. Call :meth:`advance` after
+        the forward."""
         size = self.size
         columns = self.lengths[:size]
         width = int(columns.max()) + 1
@@ -129,7 +126,7 @@ class RunningKV:
         self.valid[rows, columns] = True
         layers = [_InPlaceLayer(k, v, rows, columns, width) for k, v in zip(self.keys, self.values)]
         scenes: dict[int, tuple[PrefixState, list[int]]] = {}
-        for row, prefix in enumerate(self.prefixes[:size]):
+        for row, prefix in enumerate(prefixes):
             scenes.setdefault(id(prefix), (prefix, []))[1].append(row)
         shared = SharedPrefix([p.keys for p, _ in scenes.values()], [p.values for p, _ in scenes.values()],
                               [torch.tensor(r, device=columns.device) for _, r in scenes.values()])

@@ -16,7 +16,7 @@ from drivepi.model.generation import GenerationResult, SamplingParams, SequenceT
 from drivepi.model.grounding import AnswerWriter
 from drivepi.model.preprocess import SceneBatch
 
-from .errors import Cancelled, EngineError
+from .errors import EngineError
 
 
 @dataclass(eq=False)
@@ -164,6 +164,3 @@ class Sequence(WorkItem):
 
     def fail(self, error: BaseException) -> None:
         self.emit(error if isinstance(error, EngineError) else EngineError(str(error)))
-
-    def cancel_error(self) -> Cancelled:
-        return Cancelled("the client went away")

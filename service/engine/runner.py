@@ -56,7 +56,7 @@ class ModelRunner:
         prefixes = [s.prefix for s in sequences]
         cache, real, logits, facts = self.model.start_answers(prefixes, [s.question_ids for s in sequences],
                                                               [plan_seed(s.params) for s in sequences])
-        self.kv.add(cache, real, prefixes)
+        self.kv.add(cache, real, prefixes[0].length)
         self.rows += sequences
         for row, sequence in enumerate(sequences):
             sequence.context = None if facts.context is None else facts.context[row]
@@ -67,7 +67,7 @@ class ModelRunner:
         """Feed every running sequence its last token; next-token logits [B, V] in ``rows`` order."""
         device = self.model.device
         tokens = torch.tensor([[s.last_token] for s in self.rows], device=device)  # (B, 1)
-        cache, mask, positions, shared = self.kv.step_cache()
+        cache, mask, positions, shared = self.kv.step_cache([s.prefix for s in self.rows])
         context = None if self.rows[0].context is None else torch.stack([s.context for s in self.rows])
         logits = self.model.decode_tokens(tokens, cache, attention_mask=mask, position_ids=positions, context=context,
                                           shared_prefix=shared)
