@@ -39,6 +39,16 @@ class SceneEntry:
     def image(self, name: str) -> bytes | None:
         return next((image for camera, image in self.images if camera == name), None)
 
+    def shed_head_maps(self) -> int:
+        """Drop the head maps the prefix keeps after a question (``PrefixState.heads``; the next question
+        recomputes them); returns the bytes freed."""
+        prefix = self.prefix
+        if prefix is None or prefix.heads is None:
+            return 0
+        before = prefix.nbytes
+        prefix.heads = None
+        return before - prefix.nbytes
+
     @property
     def nbytes(self) -> int:
         total = self.scene_bytes
@@ -93,10 +103,15 @@ class SceneCache:
         self.refresh()
 
     def refresh(self) -> None:
-        """Recount bytes (an entry grew) and evict least-recently-used entries beyond the bound."""
+        """Recount bytes (an entry grew) and, beyond the bound, shed the head maps entries keep (least recently
+        used first: they are recomputed, a scene is not), then evict least-recently-used entries."""
         evicted = 0
         with self._lock:
             self.nbytes = sum(e.nbytes for e in self._entries.values())
+            for entry in self._entries.values():
+                if self.nbytes <= self.max_bytes:
+                    break
+                self.nbytes -= entry.shed_head_maps()
             # The newest entry stays even if it alone exceeds the bound: the request that made it needs it.
             while self.nbytes > self.max_bytes and len(self._entries) > 1:
                 _, entry = self._entries.popitem(last=False)

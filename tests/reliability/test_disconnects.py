@@ -116,7 +116,7 @@ def test_disconnect_storm_leaves_nothing_behind(server):
         def settled() -> bool:
             now = metrics(client)
             return (metric(now, "drivepi_running_sequences") == 0
-                    and all(metric(now, "drivepi_queue_depth", queue=q) == 0 for q in ("prefill", "heads", "decode")))
+                    and all(metric(now, "drivepi_queue_depth", queue=q) == 0 for q in ("prefill", "occupancy", "trajectory", "decode")))
 
         assert wait_for(settled, timeout=120), "sequences or queue entries were left behind"
         after = metrics(client)

@@ -160,7 +160,7 @@ def test_four_times_capacity_gets_answers_or_429s_and_nothing_is_lost(server):
         rejected = metric(after, "drivepi_rejections_total", reason="overloaded") - metric(
             before, "drivepi_rejections_total", reason="overloaded")
         assert rejected >= statuses[429]  # plus refused background prefills of uploads, which answer nobody
-        for queue in ("prefill", "heads", "decode"):
+        for queue in ("prefill", "occupancy", "trajectory", "decode"):
             assert metric(after, "drivepi_queue_depth", queue=queue) == 0
         assert metric(after, "drivepi_rejections_total", reason="deadline_exceeded") == metric(
             before, "drivepi_rejections_total", reason="deadline_exceeded")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import random
 import threading
 import time
@@ -109,7 +110,8 @@ def test_stress_with_random_cancels_leaves_the_engine_clean(
     grid = model.config.occupancy_grid
     dense_bytes = int(np.prod(grid)) * (1 + 2 * 2)  # uint8 labels + float16 flow (x, y)
     scene_bytes = SceneEntry(preprocess([scenes["stress-0"]], model.config)).scene_bytes
-    entry_bytes = scene_bytes + reference_prefixes["scene-0"].nbytes
+    # (a prefix's size without the head maps a reference answer may have left on it: the cache sheds those)
+    entry_bytes = scene_bytes + dataclasses.replace(reference_prefixes["scene-0"], heads=None).nbytes
     # Room for one scene with its dense heads and two more with prefixes: six scenes must evict.
     config = EngineConfig(max_running=8, max_batch_wait_ms=10, cache_bytes=entry_bytes * 3 + dense_bytes)
     observer = observer_class()
