@@ -100,8 +100,9 @@ class TokenSampler:
 
     def draw(self, probs: torch.Tensor, logits: torch.Tensor) -> int:
         """One token from ``probs`` [V] with this sequence's generator."""
-        if not torch.isfinite(probs).all() and torch.isfinite(logits).all():
-            # A tiny temperature overflows logits / T to inf (and inf - inf is NaN): its limit is greedy.
+        if not torch.isfinite(probs).all() and not torch.isnan(logits).any():
+            # A tiny temperature overflows logits / T to inf (and inf - inf is NaN): its limit is greedy. Masked
+            # logits (-inf: the vocabulary's padding rows, a choice's closed options) are no reason to fail.
             return int(logits.argmax())
         return int(torch.multinomial(probs, 1, generator=self.generator))
 

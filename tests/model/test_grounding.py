@@ -173,3 +173,16 @@ def test_a_caption_says_one_of_its_layouts_and_actions_whatever_the_logits(model
     layout = text.text.removeprefix("The ego car is standing still ").split(".")[0]
     action = text.text.split("It should ", 1)[1].rstrip(".")
     assert layout in LAYOUT_PHRASES.values() and action in ACTION_PHRASES, text.text
+
+
+def test_a_vanishing_temperature_samples_the_greedy_token_even_with_masked_logits():
+    """logits / 5e-324 overflows; its limit is the argmax, also when rows are -inf (vocabulary padding,
+    guided choices). NaN logits still fail: they are a broken sequence, not a limit."""
+    logits = torch.randn(768, generator=torch.Generator().manual_seed(0))
+    logits[713:] = float("-inf")
+    sampler = TokenSampler(SamplingParams(temperature=5e-324, top_p=0.9, seed=1))
+    assert sampler.sample(logits) == int(logits.argmax())
+    broken = logits.clone()
+    broken[3] = float("nan")
+    with pytest.raises(RuntimeError):
+        sampler.sample(broken)
