@@ -114,8 +114,7 @@ class DrivePIConfig(PreTrainedConfig):
     use_spatial_plan: bool = False
     # Residual dilated conv blocks between F_out (+ F_bev) and the occupancy head (heads.DenseNeck).
     dense_neck_blocks: int = 0
-    # The flow loss's weight on occupied voxels that do not move (moving ones weigh 1): too low, and the
-    # head learns that cars move and moves the parked ones too.
+    # The flow loss's weight on the static world's occupied voxels (agents, moving or parked, weigh 1).
     flow_static_weight: float = 0.01
     # The flow head reads the dense neck's map too (else F_out).
     flow_reads_neck: bool = False

@@ -29,7 +29,7 @@ from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase,
 from transformers import initialization as init
 from transformers.cache_utils import Cache
 
-from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS, Scene
+from drivepi.clients.wire import FREE_LABEL, MOVABLE_CLASSES, NUM_WAYPOINTS, Scene
 
 from .attention import ATTENTION, SharedPrefix
 from .config import DrivePIConfig
@@ -331,8 +331,9 @@ class DrivePI(PreTrainedModel):
         inputs = self.head_inputs(prefix)
         occupancy, flow = self.heads["occupancy"], self.heads["flow"]
         labels = occupancy.decode(occupancy(inputs), inputs)
-        # Free space has no velocity; zeroing it keeps the payload honest and sparse-friendly.
-        return labels, flow.decode(flow(inputs), inputs) * (labels != FREE_LABEL)[..., None]
+        # Only agents move: free space and the static world (road, buildings, …) get no velocity, as in the
+        # ground truth; zeroing them keeps the payload honest and sparse-friendly.
+        return labels, flow.decode(flow(inputs), inputs) * (labels < len(MOVABLE_CLASSES))[..., None]
 
     @torch.no_grad()
     def plan(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> torch.Tensor:
@@ -359,7 +360,7 @@ class DrivePI(PreTrainedModel):
         flow = flow_head.at(flow_head.source(inputs), scenes, voxels[:, :2])[n, voxels[:, 2]].float()
         label = logits.argmax(dim=-1)
         label[in_ego_clearance(voxels, tuple(self.config.occupancy_grid))] = FREE_LABEL
-        return VoxelReadout(logits.softmax(dim=-1), label, flow * (label != FREE_LABEL)[:, None])
+        return VoxelReadout(logits.softmax(dim=-1), label, flow * (label < len(MOVABLE_CLASSES))[:, None])
 
     # ------------------------------------------------------------------------------------------ text
 

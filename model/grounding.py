@@ -36,7 +36,7 @@ from transformers import PreTrainedTokenizerBase
 if TYPE_CHECKING:
     from .generation import TokenSampler
 
-from drivepi.clients.wire import COMMANDS, FREE_LABEL, NUM_WAYPOINTS, WAYPOINT_DT
+from drivepi.clients.wire import CLASSES, COMMANDS, FREE_LABEL, NUM_WAYPOINTS, WAYPOINT_DT
 
 from . import prompts
 from .config import DrivePIConfig
@@ -71,7 +71,7 @@ class VoxelReadout:
     """The occupancy and flow heads at N voxels: class probabilities [N, 17], decoded label [N], flow [N, 2].
 
     ``label`` is what the occupancy route returns there and ``flow`` what the flow route returns (zero
-    where the label is free).
+    where the label is not an agent's class).
     """
 
     probs: torch.Tensor
@@ -109,22 +109,29 @@ class HeadFacts:
     def row(self, index: int) -> RowFacts:
         """Plain Python values of one row, for the answer writer."""
         steps = [(float(dx), float(dy)) for dx, dy in self.plan[index].tolist()]
-        flow = tuple(float(v) for v in self.readout.flow[index].tolist()) if bool(self.has_voxel[index]) else None
-        label = int(self.readout.label[index]) if bool(self.has_voxel[index]) else None
+        has_voxel = bool(self.has_voxel[index])
+        flow = tuple(float(v) for v in self.readout.flow[index].tolist()) if has_voxel else None
+        label = int(self.readout.label[index]) if has_voxel else None
+        named = int(self.readout.probs[index, :FREE_LABEL].argmax()) if has_voxel else None
         # The ego's speed as its status gives it, else as the plan's first step implies it.
         given = bool(self.ego_mask[index])
         speed = float(self.ego[index, :2].norm() if given else self.plan[index, 0].norm() / WAYPOINT_DT)
-        return RowFacts(steps, label, flow, speed)
+        action = int(plan_action(self.plan[index].cumsum(dim=0)[None])[0])
+        return RowFacts(steps, label, flow, speed, named, action)
 
 
 @dataclass(frozen=True)
 class RowFacts:
-    """What the heads say about one question: the plan's steps, the asked voxel's label and flow, the ego speed."""
+    """What the heads say about one question: the plan's steps, the asked voxel's label and flow, the ego speed,
+    the object class the occupancy head finds likeliest at the voxel (``named``: what a class answer names
+    when the answer says an object is there) and the safe action the plan implies."""
 
     steps: list[tuple[float, float]]
     label: int | None
     flow: tuple[float, float] | None
     ego_speed: float = 0.0
+    named: int | None = None
+    action: int | None = None
 
 
 class PositionGrounding(nn.Module):
@@ -272,18 +279,17 @@ def _pairs(steps: list[tuple[float, float]]) -> str:
     return ", ".join(f"({dx:.2f}, {dy:.2f})" for dx, dy in steps)
 
 
-def _velocity(flow: tuple[float, float]) -> str:
-    return f" {flow[0]:.2f}, vy: {flow[1]:.2f}}}"
 
 
 # Where an answer's head-written parts start (the cue) and end (inclusive; None: the answer's end), in the
-# data engine's formats: a trajectory's waypoints, a class answer's velocity, a caption's ego speed and its
-# account of the surroundings.
+# data engine's formats: a trajectory's waypoints, a class answer's object class and velocity, a caption's
+# ego speed and its account of the surroundings. Whether a voxel holds an object at all stays the text's
+# call (the class answer's "free" or "{label:"); which object it is and how it moves, the heads'.
 TRAJECTORY_CUE = f"Future {NUM_WAYPOINTS}-frame trajectory:"
-VELOCITY_CUE = "{vx:"
+LABEL_CUE = "{label:"
 SPEED_CUE = "The ego car is driving at"
 NEARBY_CUE = "Nearby:"
-WRITTEN = ((TRAJECTORY_CUE, "]"), (VELOCITY_CUE, "}"), (SPEED_CUE, " m/s"), (NEARBY_CUE, None))
+WRITTEN = ((TRAJECTORY_CUE, "]"), (LABEL_CUE, None), (SPEED_CUE, " m/s"), (NEARBY_CUE, None))
 
 
 def written_spans(answer: str) -> list[tuple[str, bool]]:
@@ -306,12 +312,14 @@ def written_spans(answer: str) -> list[tuple[str, bool]]:
     return [piece for piece in pieces if piece[0]]
 
 
+ACTION_CHOICES = tuple(f" {phrase}." for phrase in ACTION_PHRASES)
+
 # Where a caption must say one of a few phrases: the model still picks, but only among them (as vLLM's
 # guided "choice" decoding), so a tiny LM cannot blend "four-way intersection" and "T-junction".
 CHOICES = (
     (re.compile(r"^The ego car is (?:driving at \d+\.\d m/s|standing still)$"),
      tuple(f" {phrase}." for phrase in LAYOUT_PHRASES.values())),
-    (re.compile(r"\. It should$"), tuple(f" {phrase}." for phrase in ACTION_PHRASES)),
+    (re.compile(r"\. It should$"), ACTION_CHOICES),
 )
 
 
@@ -371,20 +379,33 @@ class AnswerWriter:
             start = self._choice_start
             so_far, options = text[start:], self.choice[1]
             self.choice = None if so_far in options else (so_far, options)
+            if self.choice is None and so_far in ACTION_CHOICES and self.describe is not None:
+                # The action closes the caption's own words: its surroundings follow at once, cue and all, so
+                # a tiny LM thrown by an action it would not have chosen cannot wander off before "Nearby:".
+                self._write(NEARBY_CUE, " " + NEARBY_CUE)
             return
         for index, (pattern, options) in enumerate(CHOICES):
             if index not in self.chosen and pattern.search(text):
                 self.chosen.add(index)
+                if options is ACTION_CHOICES and self.facts.action is not None:
+                    options = (options[self.facts.action],)  # the caption's action is the plan's, as the action answer's
                 self.choice, self._choice_start = ("", options), len(text)
                 return
         cue = next((cue for cue, _ in WRITTEN if text.endswith(cue) and cue not in self.written), None)
-        if cue is None or (cue == NEARBY_CUE and self.describe is None):
+        if cue is None or (cue == NEARBY_CUE and self.describe is None) or (cue == LABEL_CUE and self.facts.named is None):
             return
+        self._write(cue)
+
+    def _write(self, cue: str, lead: str = "") -> None:
+        """Queue the heads' piece that follows ``cue`` (after ``lead``, tokenised on its own as training does)."""
         self.written.add(cue)
+        if lead:
+            self.pending.extend(self.tokenizer(lead, add_special_tokens=False).input_ids)
         if cue == TRAJECTORY_CUE:
             piece = f" [{_pairs(self.facts.steps)}]"
-        elif cue == VELOCITY_CUE:
-            piece = _velocity(self.facts.flow if self.facts.flow is not None else (0.0, 0.0))
+        elif cue == LABEL_CUE:
+            vx, vy = self.facts.flow if self.facts.flow is not None else (0.0, 0.0)
+            piece = prompts.format_class(self.facts.named, vx, vy).removeprefix(LABEL_CUE)
         elif cue == SPEED_CUE:
             piece = f" {self.facts.ego_speed:.1f} m/s"
         else:

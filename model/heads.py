@@ -17,7 +17,7 @@ from diffusers import DDIMScheduler
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from torch import nn
 
-from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS, RANGE_MIN, VOXEL_SIZE, WAYPOINT_DT
+from drivepi.clients.wire import FREE_LABEL, MOVABLE_CLASSES, NUM_WAYPOINTS, RANGE_MIN, VOXEL_SIZE, WAYPOINT_DT
 
 from . import losses
 from .config import DrivePIConfig
@@ -189,17 +189,22 @@ class FlowHead(ColumnHead):
         return self.mlp
 
     def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
-        """L1 weighted 1.0 on dynamic and ``flow_static_weight`` on static occupied voxels (free ignored), plus
-        1 − cos of the direction on moving ones: the L1 alone let the speed come out right with the heading wrong."""
+        """L1 weighted 1.0 on moving voxels and on every agent's (a movable class, parked or not), and
+        ``flow_static_weight`` on the static world's occupied voxels (free ignored), plus 1 − cos of the
+        direction on moving ones: the L1 alone let the speed come out right with the heading wrong.
+
+        Parked agents weigh as much as moving ones because mAVE scores both: at 0.01 the head learned that
+        cars move and gave parked cars 3.6 m/s (docs/training.md, run 15)."""
         if targets.flow is None or targets.labels is None:
             return {}
         raw, labels = self(inputs), targets.labels.long()
-        magnitude = losses.flow_loss(raw, targets.flow, labels, static_weight=self.static_weight)
+        agents = (labels < len(MOVABLE_CLASSES)) | (targets.flow.float().norm(dim=-1) > losses.FLOW_DYNAMIC_THRESHOLD)
+        magnitude = losses.flow_loss(raw, targets.flow, labels, dynamic_mask=agents, static_weight=self.static_weight)
         direction = losses.flow_direction_loss(raw, targets.flow, labels)
         return {"flow": magnitude + direction, "flow/l1": magnitude, "flow/direction": direction}
 
     def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
-        return raw.float()  # free voxels are zeroed with the occupancy labels (DrivePI.dense_heads)
+        return raw.float()  # all but agents' voxels are zeroed with the occupancy labels (DrivePI.dense_heads)
 
 
 class NeckFuse(nn.Conv2d):

@@ -266,13 +266,16 @@ def occupancy_loss(
 # --- flow, action, language ------------------------------------------------------------------------
 
 
+FLOW_DYNAMIC_THRESHOLD = 0.2  # m/s: a voxel moving faster than this is dynamic
+
+
 def flow_loss(
     pred: Tensor,
     target: Tensor,
     labels: Tensor,
     *,
     dynamic_mask: Tensor | None = None,
-    dynamic_threshold: float = 0.2,
+    dynamic_threshold: float = FLOW_DYNAMIC_THRESHOLD,
     dynamic_weight: float = 1.0,
     static_weight: float = 0.01,
     free_index: int = FREE_LABEL,
@@ -301,7 +304,7 @@ def flow_loss(
     return (error * weight).sum() / total_weight.clamp(min=_EPS)
 
 
-def flow_direction_loss(pred: Tensor, target: Tensor, labels: Tensor, *, dynamic_threshold: float = 0.2,
+def flow_direction_loss(pred: Tensor, target: Tensor, labels: Tensor, *, dynamic_threshold: float = FLOW_DYNAMIC_THRESHOLD,
                         free_index: int = FREE_LABEL) -> Tensor:
     """Mean 1 − cos(pred, target) over occupied voxels moving faster than ``dynamic_threshold`` (0 if none).
 

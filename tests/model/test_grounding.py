@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from drivepi.clients.wire import FREE_LABEL
+from drivepi.clients.wire import CLASSES, FREE_LABEL
 from drivepi.model import prompts
 from drivepi.model.checkpoint import DEFAULT_DIR, build_model
 from drivepi.model.config import DrivePIConfig
@@ -71,7 +71,7 @@ def test_answers_are_cut_where_the_heads_write(model):
     trajectory = prompts.format_trajectory([(1.0, 0.5)] * 6)
     assert written_spans(trajectory) == [(TRAJECTORY_CUE, False), (" [" + trajectory.split("[", 1)[1], True)]
     car = prompts.format_class(0, 1.25, -0.5)
-    assert written_spans(car) == [("{label: car}, {vx:", False), (" 1.25, vy: -0.50}", True)]
+    assert written_spans(car) == [("{label:", False), (" car}, {vx: 1.25, vy: -0.50}", True)]
     assert written_spans("Yes.") == [("Yes.", False)]
     ids = model.layout.answer_ids(trajectory)
     assert ids[-1] == model.layout.end_id and model.tokenizer.decode(ids[:-1]) == trajectory
@@ -90,7 +90,7 @@ def drain(writer: AnswerWriter, text: SequenceText) -> None:
         writer.observe(text.text)
 
 
-def test_the_writer_puts_the_plan_and_the_velocity_after_their_cues(model):
+def test_the_writer_puts_the_plan_after_its_cue(model):
     steps = [(4.123, 0.011), (4.2, -0.004), (4.25, 0.1), (4.3, 0.2), (4.31, 0.35), (4.4, 0.5)]
     facts = RowFacts(steps, label=0, flow=(1.234, -0.5))
     text = SequenceText(model.tokenizer, SamplingParams(max_new_tokens=200), model.layout.stop_ids)
@@ -104,12 +104,23 @@ def test_the_writer_puts_the_plan_and_the_velocity_after_their_cues(model):
     feed(model, writer, text, " Future 6-frame trajectory:")
     assert not writer.pending  # each cue is written once
 
+
+
+def test_a_class_answer_names_the_object_and_velocity_the_heads_find_there(model):
+    """The text says whether an object is there; which one it is and how it moves come from the heads."""
+    facts = RowFacts([(1.0, 0.0)] * 6, label=3, flow=(1.234, -0.5), named=3)
     text = SequenceText(model.tokenizer, SamplingParams(max_new_tokens=200), model.layout.stop_ids)
     writer = AnswerWriter(model.tokenizer, facts)
-    feed(model, writer, text, "{label: car}, {vx:")
+    feed(model, writer, text, "{label:")
     drain(writer, text)
-    assert prompts.parse_class(text.text) == prompts.ClassAnswer(0, 1.23, -0.5)
+    assert prompts.parse_class(text.text) == prompts.ClassAnswer(3, 1.23, -0.5)
     assert text.text == head_answer_text("class", facts)
+    # The head thinks the voxel free but the text said an object: it names the head's likeliest object.
+    text = SequenceText(model.tokenizer, SamplingParams(max_new_tokens=200), model.layout.stop_ids)
+    writer = AnswerWriter(model.tokenizer, RowFacts([], label=FREE_LABEL, flow=(0.0, 0.0), named=7))
+    feed(model, writer, text, "{label:")
+    drain(writer, text)
+    assert prompts.parse_class(text.text) == prompts.ClassAnswer(CLASSES.index("pedestrian"), 0.0, 0.0)
 
 
 def test_the_heads_answers_and_the_plans_action():
@@ -146,10 +157,12 @@ def test_the_writer_states_the_ego_speed_and_the_heads_surroundings(model):
     feed(model, writer, text, "The ego car is driving at")
     assert not described  # the dense heads run only once the caption reaches its surroundings
     drain(writer, text)
-    feed(model, writer, text, " on a straight road. It should go straight. Nearby:")
-    drain(writer, text)
+    feed(model, writer, text, " on a straight road. It should go straight.")
+    drain(writer, text)  # the action said, the surroundings follow at once, "Nearby:" and all
     parsed = parse_caption(text.text)
     assert described == [True] and parsed is not None
+    assert text.text.endswith("It should go straight. Nearby: a pedestrian 3.5 m ahead, walking at 1.2 m/s. "
+                              "In the grid: 1 pedestrian.")
     assert parsed.ego_speed == 7.0 and parsed.objects[0].name == "pedestrian" and parsed.counts == {"pedestrian": 1}
 
 
@@ -173,6 +186,22 @@ def test_a_caption_says_one_of_its_layouts_and_actions_whatever_the_logits(model
     layout = text.text.removeprefix("The ego car is standing still ").split(".")[0]
     action = text.text.split("It should ", 1)[1].rstrip(".")
     assert layout in LAYOUT_PHRASES.values() and action in ACTION_PHRASES, text.text
+
+
+@pytest.mark.parametrize("action", range(4))
+def test_a_caption_states_the_action_the_plan_implies(model, action):
+    from drivepi.model.world.dataengine import ACTION_PHRASES
+
+    params = SamplingParams(max_new_tokens=300, temperature=1.0, seed=action)
+    text = SequenceText(model.tokenizer, params, model.layout.stop_ids)
+    writer = AnswerWriter(model.tokenizer, RowFacts([(1.0, 0.0)] * 6, None, None, action=action))
+    sampler, generator = TokenSampler(params), torch.Generator().manual_seed(action)
+    feed(model, writer, text, "The ego car is standing still on a straight road. It should")
+    while writer.choice is not None:
+        token = writer.next(sampler, torch.randn(model.config.text_config.vocab_size, generator=generator))
+        text.add(token)
+        writer.observe(text.text)
+    assert text.text.endswith(f"It should {ACTION_PHRASES[action]}.")
 
 
 def test_a_vanishing_temperature_samples_the_greedy_token_even_with_masked_logits():
