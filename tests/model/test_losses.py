@@ -236,6 +236,21 @@ def test_flow_with_equal_weights_is_plain_l1_over_occupied() -> None:
     assert flow_loss(pred, target, torch.full_like(labels, FREE)).item() == 0.0
 
 
+def test_the_flow_head_pays_for_moving_a_parked_car_as_for_a_moving_one() -> None:
+    """mAVE scores parked agents too: the head's loss weighs them 1, the static world ``flow_static_weight``."""
+    from drivepi.model import DrivePIConfig
+    from drivepi.model.heads import DenseTargets, FlowHead
+
+    head = FlowHead(DrivePIConfig.from_preset("tiny"))
+    labels = torch.tensor([[[[0, 0, 14]]]])  # a moving car, a parked car, a building
+    target = torch.tensor([[[[[4.0, 0.0], [0.0, 0.0], [0.0, 0.0]]]]])
+    pred = torch.tensor([[[[[4.0, 0.0], [3.0, 1.0], [3.0, 1.0]]]]])  # the parked car and the building "move" alike
+    head.forward = lambda inputs: pred
+    l1 = head.loss(None, DenseTargets(labels, target, None))["flow/l1"]
+    # Per-voxel error = mean |Δ|: 0 for the moving car, 2 for the parked car and for the building.
+    assert l1.item() == pytest.approx((1.0 * 2.0 + head.static_weight * 2.0) / (2.0 + head.static_weight), rel=1e-6)
+
+
 # --- action, language, total ----------------------------------------------------------------------
 
 
