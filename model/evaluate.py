@@ -117,6 +117,7 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
     report = {
         "occupancy": {**{k: occupancy[k] for k in ("RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore",
                                                     "mIoU", "IoU_geo")},
+                      **{k: v for k, v in occupancy.items() if k.startswith("AVE/")},
                       **{f"lidar_{k}": float(np.mean([c[k] for c in consistency])) for k in ("recall", "violation")}},
         "planning": {**planning.compute(), **{f"{name}/{key}": value for name, accumulator in by_manoeuvre.items()
                                               if accumulator.num_samples for key, value in accumulator.compute().items()
@@ -170,6 +171,9 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
         "",
         f"LiDAR consistency (label-free, as for real frames): recall {_cell(occ.get('lidar_recall'))} %, "
         f"violation {_cell(occ.get('lidar_violation'))} %",
+        "",
+        "mAVE by class (m/s): " + "; ".join(f"{key.removeprefix('AVE/')} {_cell(value, 2)}"
+                                           for key, value in occ.items() if key.startswith("AVE/")),
         "",
         "| L2@1s | L2@2s | L2@3s | L2 avg | Col@1s | Col@2s | Col@3s | Col avg |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|",

@@ -56,10 +56,11 @@ def test_the_safe_action_follows_the_plan(model):
 @pytest.mark.slow
 def test_drivepi_eval_meets_the_grounded_answer_targets(model):
     text = evaluate(model, EvalConfig(num_scenes=6))["text"]
-    # The targets the shipped model meets (README): class agreement (75 % on 30 scenes) does not yet.
+    # The targets the shipped model meets on 30 scenes (README), with a margin for 6 scenes' noise.
     assert text["agreement/status"] >= 95.0 and text["agreement/action"] >= 80.0, text
+    assert text["agreement/class"] >= 85.0 and text["class_accuracy"] >= 50.0, text
     assert text["trajectory/parsed"] == 100.0 and text["agreement/trajectory"] == 100.0
-    assert text["caption/parsed"] >= 95.0 and text["class_occupied_accuracy"] >= 75.0
+    assert text["caption/parsed"] == 100.0 and text["class_occupied_accuracy"] >= 75.0
 
 
 def test_eval_checks_a_real_frame_against_its_own_lidar(model, capsys):

@@ -204,7 +204,8 @@ def test_future_obstacles_move_with_the_agents():
 
 def test_evaluation_reports_the_three_tables(small_checkpoint):
     report = evaluate(load_model(small_checkpoint), EvalConfig(num_scenes=1, max_new_tokens=4, num_status=2, num_class=2))
-    assert {"RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore", "mIoU"} <= set(report["occupancy"])
+    assert {"RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore", "mIoU", "AVE/car", "AVE/pedestrian"} \
+        <= set(report["occupancy"])
     assert 0.0 <= report["occupancy"]["RayIoU"] <= 100.0
     assert {"L2@1s", "L2@2s", "L2@3s", "L2_avg", "Collision_avg"} <= set(report["planning"])
     text = report["text"]
@@ -213,6 +214,7 @@ def test_evaluation_reports_the_three_tables(small_checkpoint):
         assert f"agreement/{task}" in text
     tables = format_tables(report)
     assert tables.count("\n|---:") == 4 and "RayIoU@2" in tables and "action acc." in tables and "agreement" in tables
+    assert "mAVE by class (m/s): car " in tables
 
 
 def test_eval_command_writes_json(tmp_path, small_checkpoint):
