@@ -36,7 +36,7 @@ from transformers import PreTrainedTokenizerBase
 if TYPE_CHECKING:
     from .generation import TokenSampler
 
-from drivepi.clients.wire import CLASSES, COMMANDS, FREE_LABEL, NUM_WAYPOINTS, WAYPOINT_DT
+from drivepi.clients.wire import COMMANDS, FREE_LABEL, NUM_WAYPOINTS, WAYPOINT_DT
 
 from . import prompts
 from .config import DrivePIConfig

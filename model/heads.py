@@ -17,7 +17,14 @@ from diffusers import DDIMScheduler
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from torch import nn
 
-from drivepi.clients.wire import FREE_LABEL, MOVABLE_CLASSES, NUM_WAYPOINTS, RANGE_MIN, VOXEL_SIZE, WAYPOINT_DT
+from drivepi.clients.wire import (
+    FREE_LABEL,
+    MOVABLE_CLASSES,
+    NUM_WAYPOINTS,
+    RANGE_MIN,
+    VOXEL_SIZE,
+    WAYPOINT_DT,
+)
 
 from . import losses
 from .config import DrivePIConfig
