@@ -42,7 +42,7 @@ from drivepi.clients.wire import Scene
 from drivepi.model import DrivePI, load_default
 from drivepi.model.drivepi import PrefixState
 from drivepi.model.generation import SamplingParams
-from drivepi.model.grounding import TRAJECTORY_CUE, VELOCITY_CUE
+from drivepi.model.grounding import WRITTEN
 from drivepi.model.preprocess import preprocess
 from drivepi.model.world import generate_scene
 from drivepi.service.engine import Engine, EngineConfig
@@ -112,9 +112,10 @@ def transformers_throughput(model: DrivePI, llm: Qwen2ForCausalLM, prefixes: dic
         expected = reference[scene_id, question]
         written = len(expected)  # transformers writes no head numbers: compare up to the writer's cue
         text = model.tokenizer.decode(expected)
-        for cue in (TRAJECTORY_CUE, VELOCITY_CUE):
+        for cue, _ in WRITTEN:
             if cue in text:
-                written = next(n for n in range(len(expected) + 1) if cue in model.tokenizer.decode(expected[:n]))
+                found = next(n for n in range(len(expected) + 1) if cue in model.tokenizer.decode(expected[:n]))
+                written = min(written, found)
         same += ids[:written] == expected[:written]
     return time.perf_counter() - started, tokens, same
 

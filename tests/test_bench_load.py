@@ -114,3 +114,11 @@ def test_static_batches_stamp_each_request_by_the_steps_of_its_own_tokens(monkey
     assert status.ttft == pytest.approx(caption.ttft) and status.ttft < status.e2e
     assert status.e2e == pytest.approx(caption.e2e, abs=1e-3)  # both finish when the batch's generate() returns
     assert upload.ttft is None and caption.e2e <= upload.e2e <= action.ttft <= action.e2e <= duration
+
+
+@pytest.mark.parametrize("name", sorted(path.stem for path in BENCH.glob("*.py")))
+def test_every_benchmark_imports(name, monkeypatch):
+    """A benchmark that no longer imports (a renamed model API) fails here, not when someone measures."""
+    monkeypatch.syspath_prepend(str(BENCH))  # benchmarks import their siblings
+    monkeypatch.syspath_prepend(str(BENCH.parent / "tests"))  # and the test support (one server spawner)
+    assert callable(getattr(_load(name), "main", None)) or name in {"static_batching", "stock_generate"}
