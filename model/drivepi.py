@@ -125,6 +125,12 @@ class PrefixState:
         return DynamicCache(ddp_cache_data=[(k.clone(), v.clone()) for k, v in zip(self.keys, self.values)])
 
 
+def agents_only(flow: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """``flow`` [..., 2] zeroed wherever ``labels`` [...] is not an agent's class: free space and the static
+    world (road, buildings, …) do not move, as in the ground truth, and zeros keep the payload sparse."""
+    return flow * (labels < len(MOVABLE_CLASSES))[..., None]
+
+
 def row_scenes(rows: torch.Tensor, num_rows: int, num_scenes: int) -> torch.Tensor:
     """Scene index of each of ``rows``, when ``num_rows`` rows hold ``num_scenes`` scenes' questions scene by scene."""
     if num_rows % num_scenes:
@@ -331,9 +337,7 @@ class DrivePI(PreTrainedModel):
         inputs = self.head_inputs(prefix)
         occupancy, flow = self.heads["occupancy"], self.heads["flow"]
         labels = occupancy.decode(occupancy(inputs), inputs)
-        # Only agents move: free space and the static world (road, buildings, …) get no velocity, as in the
-        # ground truth; zeroing them keeps the payload honest and sparse-friendly.
-        return labels, flow.decode(flow(inputs), inputs) * (labels < len(MOVABLE_CLASSES))[..., None]
+        return labels, agents_only(flow.decode(flow(inputs), inputs), labels)
 
     @torch.no_grad()
     def plan(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> torch.Tensor:
@@ -360,7 +364,7 @@ class DrivePI(PreTrainedModel):
         flow = flow_head.at(flow_head.source(inputs), scenes, voxels[:, :2])[n, voxels[:, 2]].float()
         label = logits.argmax(dim=-1)
         label[in_ego_clearance(voxels, tuple(self.config.occupancy_grid))] = FREE_LABEL
-        return VoxelReadout(logits.softmax(dim=-1), label, flow * (label < len(MOVABLE_CLASSES))[:, None])
+        return VoxelReadout(logits.softmax(dim=-1), label, agents_only(flow, label))
 
     # ------------------------------------------------------------------------------------------ text
 

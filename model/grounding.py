@@ -279,8 +279,6 @@ def _pairs(steps: list[tuple[float, float]]) -> str:
     return ", ".join(f"({dx:.2f}, {dy:.2f})" for dx, dy in steps)
 
 
-
-
 # Where an answer's head-written parts start (the cue) and end (inclusive; None: the answer's end), in the
 # data engine's formats: a trajectory's waypoints, a class answer's object class and velocity, a caption's
 # ego speed and its account of the surroundings. Whether a voxel holds an object at all stays the text's

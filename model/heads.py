@@ -180,8 +180,8 @@ class OccupancyHead(ColumnHead):
 class FlowHead(ColumnHead):
     """Per-voxel (vx, vy): an MLP on the same upsampled features, channel-to-height like the occupancy head.
 
-    It reads F_out unless ``flow_reads_neck``: trained on the neck with static voxels at 0.01 in its loss
-    (docs/training.md, run 12) it learned to move parked cars, and held-out mAVE went 2.92 → 4.36.
+    It reads F_out unless ``flow_reads_neck``: on the neck it fits the training scenes better but held-out
+    mAVE is worse (docs/training.md, runs 12 and 16).
     """
 
     def __init__(self, config: DrivePIConfig) -> None:
@@ -211,7 +211,7 @@ class FlowHead(ColumnHead):
         return {"flow": magnitude + direction, "flow/l1": magnitude, "flow/direction": direction}
 
     def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
-        return raw.float()  # all but agents' voxels are zeroed with the occupancy labels (DrivePI.dense_heads)
+        return raw.float()  # all but agents' voxels are zeroed with the occupancy labels (drivepi.agents_only)
 
 
 class NeckFuse(nn.Conv2d):
