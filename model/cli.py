@@ -33,6 +33,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--seed", type=int, default=0, help="seed of the weights and of the training scenes")
     train.add_argument("--steps", default="encoder=300,align=30,finetune=470",
                        help="steps per stage, e.g. encoder=300,align=30,finetune=470 (0 or absent skips a stage)")
+    train.add_argument("--lr", default="", metavar="STAGE=RATE,…",
+                       help="peak learning rates by stage, e.g. heads=3e-4 (the other stages keep their defaults)")
     train.add_argument("--batch-size", type=int, default=2, help="scenes per step")
     train.add_argument("--questions", type=int, default=12, help="QA pairs per scene and step")
     train.add_argument("--text-scenes", type=int, default=400, help="the text stage: scenes in its prefix cache")
@@ -141,6 +143,20 @@ def parse_steps(text: str) -> dict[str, int]:
     return steps
 
 
+def parse_rates(text: str) -> dict[str, float]:
+    """``heads=3e-4`` → {"heads": 0.0003}; a clear error for anything else."""
+    rates = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        name, _, value = item.partition("=")
+        try:
+            rates[name] = float(value)
+        except ValueError:
+            raise SystemExit(f"--lr: {item!r} is not STAGE=RATE") from None
+        if not rates[name] > 0:
+            raise SystemExit(f"--lr: {item!r}: the rate must be positive")
+    return rates
+
+
 def parse_overrides(text: str) -> dict[str, object]:
     """``use_bev_skip=true,patch_size=5`` → {"use_bev_skip": True, "patch_size": 5} (values read as JSON)."""
     overrides: dict[str, object] = {}
@@ -159,8 +175,9 @@ def run_train(args: argparse.Namespace) -> None:
     from .train import TrainConfig, Trainer
 
     try:
+        defaults = TrainConfig.__dataclass_fields__["lr"].default_factory()  # type: ignore[misc]
         config = TrainConfig(out_dir=args.out, init=args.init, init_overrides=parse_overrides(args.init_set),
-                             seed=args.seed, steps=parse_steps(args.steps),
+                             seed=args.seed, steps=parse_steps(args.steps), lr={**defaults, **parse_rates(args.lr)},
                              batch_size=args.batch_size, questions_per_scene=args.questions,
                              checkpoint_every=args.checkpoint_every, threads=args.threads, device=args.device,
                              loader_workers=args.loader_workers, text_scenes=args.text_scenes,

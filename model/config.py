@@ -38,13 +38,13 @@ _LLM_PRESETS: dict[str, dict[str, Any]] = {
 _VISION_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(bev_channels=64, camera_channels=48, image_size=[96, 176], use_bev_skip=True,
                          use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
-                         use_spatial_plan=True, dense_neck_blocks=4),
+                         use_spatial_plan=True, dense_neck_blocks=4, motion_time_bins=5),
     "qwen2.5-0.5b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
                          use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
-                         use_spatial_plan=True, dense_neck_blocks=4),
+                         use_spatial_plan=True, dense_neck_blocks=4, motion_time_bins=5),
     "qwen2.5-3b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
                          use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
-                         use_spatial_plan=True, dense_neck_blocks=4),
+                         use_spatial_plan=True, dense_neck_blocks=4, motion_time_bins=5),
 }
 
 PRESETS = tuple(_LLM_PRESETS)
@@ -118,6 +118,13 @@ class DrivePIConfig(PreTrainedConfig):
     flow_static_weight: float = 0.01
     # The flow head reads the dense neck's map too (else F_out).
     flow_reads_neck: bool = False
+    # The flow head also reads the LiDAR returns above the road at full resolution, one channel per time-lag
+    # bin (encoder.motion_image, its heads.LidarBranch): where an object was in each sweep (0: no such input).
+    motion_time_bins: int = 0
+    motion_channels: int = 32
+    # The occupancy head also reads the newest sweep's returns per voxel (encoder.voxel_returns, its LidarBranch).
+    use_voxel_returns: bool = False
+    returns_channels: int = 32
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50

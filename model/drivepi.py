@@ -33,7 +33,7 @@ from drivepi.clients.wire import FREE_LABEL, MOVABLE_CLASSES, NUM_WAYPOINTS, Sce
 
 from .attention import ATTENTION, SharedPrefix
 from .config import DrivePIConfig
-from .encoder import BEVEncoder
+from .encoder import BEVEncoder, motion_image, voxel_returns
 from .generation import DEFAULT_PLAN_SEED, GenerationResult, SamplingParams, generate
 from .grounding import (
     EGO_SCALE,
@@ -48,6 +48,8 @@ from .grounding import (
 )
 from .heads import (
     ActionDiffusionHead,
+    BranchBlock,
+    BranchProjection,
     DenseNeck,
     DenseTargets,
     FlowHead,
@@ -71,7 +73,9 @@ class PrefixState:
 
     ``keys``/``values`` hold the KV cache of the system + vision tokens per layer, [B, kv_heads, T, head_dim];
     ``vision_hidden`` [B, N, C_l] is what the dense heads read, with F_bev [B, C, X, Y] as ``bev`` when the
-    model's heads read the encoder's map too (``use_bev_skip``; else None). Ego status rides along for the planner.
+    model's heads read the encoder's map too (``use_bev_skip``; else None); the LiDAR images the heads' branches
+    read, uint8: ``motion`` [B, T, X, Y] for the flow head (``motion_time_bins``) and ``returns`` [B, Z, X, Y]
+    for the occupancy head (``use_voxel_returns``). Ego status rides along for the planner.
     """
 
     keys: list[torch.Tensor]
@@ -81,6 +85,8 @@ class PrefixState:
     ego_mask: torch.Tensor
     command: torch.Tensor
     bev: torch.Tensor | None = None
+    motion: torch.Tensor | None = None
+    returns: torch.Tensor | None = None
     # What the heads read, kept once computed outside autograd (DrivePI.head_inputs): the dense neck is a few
     # convolutions over the whole map, too dear to rerun for every question about the same scene.
     heads: HeadInputs | None = field(default=None, repr=False, compare=False)
@@ -95,9 +101,10 @@ class PrefixState:
 
     @property
     def nbytes(self) -> int:
-        tensors = [*self.keys, *self.values, self.vision_hidden, self.ego, self.ego_mask, self.command, self.bev]
+        tensors = [*self.keys, *self.values, self.vision_hidden, self.ego, self.ego_mask, self.command, self.bev,
+                   self.motion, self.returns]
         if self.heads is not None:
-            tensors += [self.heads.features, self.heads.dense]
+            tensors += [self.heads.features, self.heads.dense, self.heads.motion, self.heads.returns]
         return sum(t.numel() * t.element_size() for t in tensors if t is not None)
 
     def select(self, index: int) -> PrefixState:
@@ -107,7 +114,7 @@ class PrefixState:
 
         return PrefixState([take(k) for k in self.keys], [take(v) for v in self.values], take(self.vision_hidden),
                            take(self.ego), take(self.ego_mask), take(self.command),
-                           None if self.bev is None else take(self.bev))
+                           *(None if t is None else take(t) for t in (self.bev, self.motion, self.returns)))
 
     @staticmethod
     def concat(states: Sequence[PrefixState]) -> PrefixState:
@@ -117,7 +124,8 @@ class PrefixState:
             [torch.cat([s.keys[i] for s in states]) for i in layers],
             [torch.cat([s.values[i] for s in states]) for i in layers],
             *(torch.cat([getattr(s, name) for s in states]) for name in ("vision_hidden", "ego", "ego_mask", "command")),
-            None if states[0].bev is None else torch.cat([s.bev for s in states]),
+            *(None if getattr(states[0], name) is None else torch.cat([getattr(s, name) for s in states])
+              for name in ("bev", "motion", "returns")),
         )
 
     def cache(self) -> DynamicCache:
@@ -245,7 +253,8 @@ class DrivePI(PreTrainedModel):
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
-        if isinstance(module, (BEVSkip, VoxelFeatureProjection, ZeroLinear, SpatialCondition, NeckOutput)):
+        if isinstance(module, (BEVSkip, VoxelFeatureProjection, ZeroLinear, SpatialCondition, NeckOutput,
+                               BranchBlock, BranchProjection)):
             init.zeros_(module.weight)
             if module.bias is not None:
                 init.zeros_(module.bias)
@@ -311,8 +320,21 @@ class DrivePI(PreTrainedModel):
         return PrefixState(
             keys=[layer.keys for layer in cache.layers], values=[layer.values for layer in cache.layers],
             vision_hidden=vision, ego=batch.ego, ego_mask=batch.ego_mask, command=batch.command,
-            bev=bev if self.bev_decoder.skip is not None else None,
+            bev=bev if self.bev_decoder.skip is not None else None, **self.lidar_images(batch),
         )
+
+    def lidar_images(self, batch: SceneBatch) -> dict[str, torch.Tensor | None]:
+        """The LiDAR images the heads' branches read (``encoder.motion_image``, ``encoder.voxel_returns``), by
+        PrefixState field; None for a head without a branch."""
+        config, grid = self.config, tuple(self.config.occupancy_grid)
+        return {"motion": motion_image(batch, grid[:2], config.motion_time_bins, config.max_time_lag)
+                if config.motion_time_bins else None,
+                "returns": voxel_returns(batch, grid) if config.use_voxel_returns else None}
+
+    def lidar_maps(self, images: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor | None]:
+        """The heads' LiDAR branch maps of ``images`` (by field), as :class:`HeadInputs` carries them."""
+        heads = (self.heads["flow"], self.heads["occupancy"])
+        return {head.image: head.lidar_map(images.get(head.image)) for head in heads}
 
     def head_inputs(self, prefix: PrefixState) -> HeadInputs:
         """What the dense heads read for a prefix: F_out, the dense neck's map, the ego status and the command.
@@ -324,7 +346,8 @@ class DrivePI(PreTrainedModel):
             return prefix.heads
         features = self.bev_decoder(prefix.vision_hidden, prefix.bev)
         dense = None if self.dense_neck is None else self.dense_neck(features, prefix.bev)
-        inputs = HeadInputs(features, prefix.ego, prefix.ego_mask, prefix.command, dense)
+        inputs = HeadInputs(features, prefix.ego, prefix.ego_mask, prefix.command, dense,
+                            **self.lidar_maps({"motion": prefix.motion, "returns": prefix.returns}))
         if not torch.is_grad_enabled():
             prefix.heads = inputs
         return inputs
@@ -360,8 +383,8 @@ class DrivePI(PreTrainedModel):
         """The occupancy and flow heads at ``voxels`` [N, 3] of scenes ``scenes`` [N]: what their routes return there."""
         n = torch.arange(len(voxels), device=voxels.device)
         occupancy, flow_head = self.heads["occupancy"], self.heads["flow"]
-        logits = occupancy.at(occupancy.source(inputs), scenes, voxels[:, :2])[n, voxels[:, 2]].float()
-        flow = flow_head.at(flow_head.source(inputs), scenes, voxels[:, :2])[n, voxels[:, 2]].float()
+        logits = occupancy.at(inputs, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
+        flow = flow_head.at(inputs, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
         label = logits.argmax(dim=-1)
         label[in_ego_clearance(voxels, tuple(self.config.occupancy_grid))] = FREE_LABEL
         return VoxelReadout(logits.softmax(dim=-1), label, agents_only(flow, label))
@@ -512,9 +535,8 @@ class DrivePI(PreTrainedModel):
         row_scene = torch.tensor([entries.index(key) for key in keys], device=device)
         firsts = [keys.index(key) for key in entries]
         inputs = [self.head_inputs(prefixes[row]) for row in firsts]
-        dense = None if inputs[0].dense is None else torch.cat([i.dense for i in inputs])
-        batch_inputs = HeadInputs(*(torch.cat([getattr(i, name) for i in inputs]) for name in
-                                    ("features", "ego", "ego_mask", "command")), dense)
+        batch_inputs = HeadInputs(*(None if getattr(inputs[0], name) is None else torch.cat([getattr(i, name) for i in inputs])
+                                    for name in ("features", "ego", "ego_mask", "command", "dense", "motion", "returns")))
         noise = torch.cat([plan_noise(plan_seeds[row], 1) if plan_seeds[row] is not None
                            else torch.randn(1, 1, NUM_WAYPOINTS, 2) for row in firsts])
         # Right padding needs no attention mask here: a pad comes after every real token of its row.
@@ -543,9 +565,10 @@ class DrivePI(PreTrainedModel):
         groups = [] if text_ids is None else [text_ids] if isinstance(text_ids, torch.Tensor) else list(text_ids)
         slots = [answer_slots] if isinstance(answer_slots, torch.Tensor) or answer_slots is None else list(answer_slots)
         if isinstance(scenes, PrefixState):
-            prefix, bev = scenes, scenes.bev
+            prefix, bev, images = scenes, scenes.bev, {"motion": scenes.motion, "returns": scenes.returns}
             features = self.bev_decoder(scenes.vision_hidden, bev)
         else:
+            images = self.lidar_images(scenes)
             cache = DynamicCache(config=self.config.text_config) if groups else None
             _, vision, bev = self._prefix(scenes, cache)
             features = self.bev_decoder(vision.detach() if detach_dense else vision, bev)
@@ -553,14 +576,14 @@ class DrivePI(PreTrainedModel):
                 prefix = PrefixState([layer.keys for layer in cache.layers], [layer.values for layer in cache.layers],
                                      vision, scenes.ego, scenes.ego_mask, scenes.command)
         dense = None if self.dense_neck is None else self.dense_neck(features, bev if self.bev_decoder.skip else None)
-        inputs = HeadInputs(features, scenes.ego, scenes.ego_mask, scenes.command, dense)
+        inputs = HeadInputs(features, scenes.ego, scenes.ego_mask, scenes.command, dense, **self.lidar_maps(images))
         output = DrivePIOutput(features)
         if targets is not None:
             for name, head in self.heads.items():
                 if loss_heads is None or name in loss_heads:
                     output.losses.update(head.loss(inputs, targets))
         text_inputs = HeadInputs(features.detach(), scenes.ego, scenes.ego_mask, scenes.command,
-                                 None if dense is None else dense.detach())
+                                 *(None if t is None else t.detach() for t in (dense, inputs.motion, inputs.returns)))
         for ids, group_slots in zip(groups, slots * len(groups) if len(slots) == 1 else slots):
             output.text.append(self._text_rows(prefix, ids, group_slots, text_inputs, noise))
         return output

@@ -159,3 +159,45 @@ class BEVEncoder(nn.Module):
         lidar = lidar * has_points.to(dtype)[:, None, None, None]
         camera = camera * batch.camera_mask.any(dim=1).to(dtype)[:, None, None, None]
         return self.fuse(torch.cat([lidar, camera], dim=1))
+
+
+MOTION_Z_MIN, MOTION_Z_MAX = 0.3, 3.0  # m above the road: what agents are hit at, not the road itself
+
+
+def motion_image(batch: SceneBatch, grid: tuple[int, int], time_bins: int, max_time_lag: float) -> torch.Tensor:
+    """uint8 [B, time_bins, X, Y]: LiDAR returns 0.3–3 m above the road per occupancy column and time-lag bin.
+
+    The sweeps are in the current ego frame, so the static world lands in the same column in every bin and an
+    agent moves across bins: the flow head reads its track at the grid's own 0.4 m (F_bev's cells are 0.8 m,
+    and the LLM's tokens coarser). Counts saturate at 255; a frame of one sweep fills bin 0 alone.
+    """
+    points, b = batch.points, batch.batch_size
+    ix = torch.floor((points[:, 0] - RANGE_MIN[0]) / VOXEL_SIZE).long()
+    iy = torch.floor((points[:, 1] - RANGE_MIN[1]) / VOXEL_SIZE).long()
+    t = (points[:, 4] / max_time_lag * time_bins).long()
+    keep = ((ix >= 0) & (ix < grid[0]) & (iy >= 0) & (iy < grid[1]) & (points[:, 2] >= MOTION_Z_MIN)
+            & (points[:, 2] < MOTION_Z_MAX) & (t >= 0) & (t < time_bins))
+    flat = ((batch.point_batch[keep] * time_bins + t[keep]) * grid[0] + ix[keep]) * grid[1] + iy[keep]
+    counts = torch.bincount(flat, minlength=b * time_bins * grid[0] * grid[1])
+    return counts.clamp(max=255).to(torch.uint8).view(b, time_bins, grid[0], grid[1])
+
+
+NEWEST_SWEEP_LAG = 0.025  # s: the keyframe's own sweep (time lag 0), not the older ones 0.05 s apart
+
+
+def voxel_returns(batch: SceneBatch, grid: tuple[int, int, int]) -> torch.Tensor:
+    """uint8 [B, Z, X, Y]: the newest sweep's LiDAR returns in each occupancy voxel (saturating at 255).
+
+    A return is a surface where it lands, in any world: the occupancy head reads them voxel by voxel (F_bev
+    bins heights over 0.8 m cells, and the LLM's tokens are coarser still). The newest sweep alone, so a
+    moving object is not smeared and a one-sweep frame (a nuScenes keyframe) reads as a ten-sweep one does.
+    """
+    points, b = batch.points, batch.batch_size
+    index = [torch.floor((points[:, axis] - RANGE_MIN[axis]) / VOXEL_SIZE).long() for axis in range(3)]
+    keep = points[:, 4] < NEWEST_SWEEP_LAG
+    for axis, n in enumerate(grid):
+        keep &= (index[axis] >= 0) & (index[axis] < n)
+    ix, iy, iz = (i[keep] for i in index)
+    flat = ((batch.point_batch[keep] * grid[2] + iz) * grid[0] + ix) * grid[1] + iy
+    counts = torch.bincount(flat, minlength=b * grid[2] * grid[0] * grid[1])
+    return counts.clamp(max=255).to(torch.uint8).view(b, grid[2], grid[0], grid[1])

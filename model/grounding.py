@@ -281,8 +281,8 @@ def _pairs(steps: list[tuple[float, float]]) -> str:
 
 # Where an answer's head-written parts start (the cue) and end (inclusive; None: the answer's end), in the
 # data engine's formats: a trajectory's waypoints, a class answer's object class and velocity, a caption's
-# ego speed and its account of the surroundings. Whether a voxel holds an object at all stays the text's
-# call (the class answer's "free" or "{label:"); which object it is and how it moves, the heads'.
+# ego speed and its account of the surroundings. Whether a voxel holds an object at all (a class answer's
+# "free" or "{label:") is the occupancy head's call too (AnswerWriter.constrain).
 TRAJECTORY_CUE = f"Future {NUM_WAYPOINTS}-frame trajectory:"
 LABEL_CUE = "{label:"
 SPEED_CUE = "The ego car is driving at"
@@ -322,6 +322,13 @@ CHOICES = (
 
 
 @functools.lru_cache(maxsize=4)
+def _class_openings(tokenizer: PreTrainedTokenizerBase) -> tuple[int, list[int]]:
+    """A class answer's first token when the voxel is free ("free"), and the tokens of its opening otherwise."""
+    free = tokenizer(prompts.format_class(FREE_LABEL), add_special_tokens=False).input_ids
+    return free[0], tokenizer(LABEL_CUE, add_special_tokens=False).input_ids
+
+
+@functools.lru_cache(maxsize=4)
 def _token_texts(tokenizer: PreTrainedTokenizerBase) -> tuple[str, ...]:
     """Every token's text on its own (for guided choices: which tokens keep an option open)."""
     return tuple(tokenizer.decode([index]) for index in range(len(tokenizer)))
@@ -347,6 +354,8 @@ class AnswerWriter:
         self.written: set[str] = set()
         self.choice: tuple[str, tuple[str, ...]] | None = None  # (text so far in the choice, its options)
         self.chosen: set[int] = set()
+        self.started = False  # whether the answer has its first token
+        self.opening: list[int] = []  # the rest of a class answer's "{label:" once its "{" is chosen
 
     def next(self, sampler: TokenSampler, logits: torch.Tensor) -> int:
         """The next token: a pending written one, else the sampler's pick from ``logits`` (within a choice's options)."""
@@ -358,7 +367,20 @@ class AnswerWriter:
         return self.pending.popleft() if self.pending else None
 
     def constrain(self, logits: torch.Tensor) -> torch.Tensor:
-        """``logits`` [V] kept to the tokens that leave a choice's options open (unchanged outside a choice)."""
+        """``logits`` [V] kept to the tokens that leave a choice's options open (unchanged outside a choice).
+
+        A class answer's first token ("free" or the "{" of "{label:", when the text would start one) is the
+        occupancy head's call at the asked voxel: the class answer then says exactly what the occupancy route
+        returns there, as a status answer follows its own reading of the voxel.
+        """
+        if not self.started and self.facts.label is not None and self.facts.named is not None:
+            free, opening = _class_openings(self.tokenizer)
+            if int(logits.argmax()) in (free, opening[0]):
+                chosen = free if self.facts.label == FREE_LABEL else opening[0]
+                self.opening = [] if chosen == free else opening[1:]
+                masked = torch.full_like(logits, float("-inf"))
+                masked[chosen] = logits[chosen]
+                return masked
         if self.choice is None:
             return logits
         so_far, options = self.choice
@@ -371,6 +393,9 @@ class AnswerWriter:
 
     def observe(self, text: str) -> None:
         """Look at the answer so far; queue the heads' numbers when it has just reached a cue, follow a choice."""
+        if not self.started:
+            self.started = True
+            self.pending.extend(self.opening)
         if self.pending:
             return
         if self.choice is not None:

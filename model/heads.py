@@ -57,7 +57,8 @@ class HeadInputs:
     """What every dense head reads: F_out [B, C, X, Y] and the ego status and command of the B scenes.
 
     ``dense`` is the dense neck's map (:class:`DenseNeck`, when the model has one): what the occupancy head
-    reads instead of F_out (``ColumnHead.reads_neck``). The flow head and the planner read F_out.
+    reads instead of F_out (``ColumnHead.reads_neck``). The flow head and the planner read F_out. ``motion``
+    and ``returns`` are the flow and occupancy heads' LiDAR branch maps (:class:`LidarBranch`), when they have one.
     """
 
     features: torch.Tensor
@@ -65,6 +66,8 @@ class HeadInputs:
     ego_mask: torch.Tensor  # [B] bool
     command: torch.Tensor  # [B] long
     dense: torch.Tensor | None = None  # [B, C, X, Y]
+    motion: torch.Tensor | None = None  # [B, C_b, X·s, Y·s], at the occupancy grid's resolution
+    returns: torch.Tensor | None = None  # [B, C_b, X·s, Y·s]
 
     @property
     def voxel_features(self) -> torch.Tensor:
@@ -95,6 +98,44 @@ class DenseHead(nn.Module):
         raise NotImplementedError
 
 
+class BranchBlock(nn.Conv2d):
+    """A residual conv of a LiDAR branch; starts at zero, so a block added to a trained branch changes nothing."""
+
+
+class BranchProjection(nn.Conv2d):
+    """A LiDAR branch's 1×1 conv into its head's pixel features; starts at zero (the head starts as it was)."""
+
+
+class LidarBranch(nn.Module):
+    """A full-resolution LiDAR image [B, K, X, Y] (counts, read as log1p) → features added to a column head's pixels.
+
+    A 3×3 stem and residual dilated 3×3 convolutions give a map [B, C_b, X, Y] (:meth:`map`, computed once per
+    scene and kept in :class:`HeadInputs`); a zero-initialised 1×1 conv adds it to the head's pixel features,
+    so a head given a branch predicts what it did until the branch is trained (tested).
+    """
+
+    def __init__(self, in_channels: int, channels: int, out_channels: int, dilations: tuple[int, ...]) -> None:
+        super().__init__()
+        self.stem = nn.Conv2d(in_channels, channels, 3, padding=1)
+        self.blocks = nn.ModuleList(BranchBlock(channels, channels, 3, padding=d, dilation=d) for d in dilations)
+        self.projection = BranchProjection(channels, out_channels, 1)
+
+    def map(self, image: torch.Tensor) -> torch.Tensor:
+        x = self.stem(torch.log1p(image.to(self.stem.weight.dtype)))
+        for block in self.blocks:
+            x = x + block(F.silu(x))
+        return F.silu(x)
+
+    def add(self, pixels: torch.Tensor, lidar_map: torch.Tensor) -> torch.Tensor:
+        """Pixel features [B, C, X, Y] with the projected map added."""
+        return pixels + self.projection(lidar_map)
+
+    def add_at(self, pixels: torch.Tensor, lidar_map: torch.Tensor, scenes: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
+        """Pixel features [N, C] at ``at`` [N, 2] of scenes ``scenes`` [N] with the projected map added."""
+        picked = lidar_map[scenes, :, at[:, 0], at[:, 1]]  # (N, C_b)
+        return pixels + picked @ self.projection.weight.flatten(1).T + self.projection.bias
+
+
 class ColumnHead(DenseHead):
     """Upsample ×s → 3×3 conv → per-pixel MLP to Z·channels: FlashOcc's channel-to-height layout.
 
@@ -105,6 +146,7 @@ class ColumnHead(DenseHead):
 
     window = 2  # cells each side of the pixel's cell: covers the 3×3 conv's reach after bilinear ×2
     reads_neck = True  # the dense neck's map (HeadInputs.voxel_features), else F_out itself
+    image = ""  # the LiDAR image (PrefixState field) its branch reads; its map is HeadInputs' field of that name
 
     def __init__(self, config: DrivePIConfig, channels: int) -> None:
         super().__init__()
@@ -112,6 +154,7 @@ class ColumnHead(DenseHead):
         self.scale = config.upsample_factor
         self.upsample = nn.Upsample(scale_factor=self.scale, mode="bilinear", align_corners=False)
         self.final_conv = nn.Conv2d(c, c, 3, padding=1)
+        self.lidar: LidarBranch | None = None  # set by a head that reads a LiDAR image
 
     @property
     def columns(self) -> nn.Module:
@@ -122,13 +165,24 @@ class ColumnHead(DenseHead):
         """The map this head reads: the dense neck's, or F_out for a head that does not read the neck."""
         return inputs.voxel_features if self.reads_neck else inputs.features
 
+    def lidar_map(self, image: torch.Tensor | None) -> torch.Tensor | None:
+        """The branch's map of a scene's LiDAR image (None without a branch or an image)."""
+        return None if self.lidar is None or image is None else self.lidar.map(image)
+
+    def pixel_features(self, inputs: HeadInputs) -> torch.Tensor:
+        """What the per-pixel MLP reads, [B, C, X·s, Y·s]."""
+        x = self.final_conv(self.upsample(self.source(inputs)))
+        lidar_map = getattr(inputs, self.image, None) if self.lidar is not None else None
+        return x if lidar_map is None else self.lidar.add(x, lidar_map)
+
     def forward(self, inputs: HeadInputs) -> torch.Tensor:
-        x = self.final_conv(self.upsample(self.source(inputs))).permute(0, 2, 3, 1)  # (B, X, Y, C)
+        x = self.pixel_features(inputs).permute(0, 2, 3, 1)  # (B, X, Y, C)
         b, gx, gy, _ = x.shape
         return self.columns(x).view(b, gx, gy, self.z, self.channels)  # (B, X, Y, Z, channels)
 
-    def at(self, features: torch.Tensor, scenes: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
-        """Raw output [N, Z, channels] at ``pixels`` [N, 2] (grid i, j) of scenes ``scenes`` [N] of F_out [S, C, X, Y]."""
+    def pixel_features_at(self, inputs: HeadInputs, scenes: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+        """:meth:`pixel_features` at ``pixels`` [N, 2] of scenes ``scenes`` [N] alone, [N, C]."""
+        features = self.source(inputs)
         w, s = self.window, self.scale
         side = 2 * w + 1
         padded = F.pad(features, (w, w, w, w), mode="replicate")
@@ -148,17 +202,29 @@ class ColumnHead(DenseHead):
         n = torch.arange(len(pixels), device=features.device)
         patches = torch.stack([up[n, :, centre[:, 0] + di, centre[:, 1] + dj] for di in (-1, 0, 1) for dj in (-1, 0, 1)], -1)
         conv = self.final_conv
-        out = torch.einsum("ncq,ocq->no", patches, conv.weight.flatten(2)) + conv.bias  # (N, C) at the pixel
-        return self.columns(out).view(-1, self.z, self.channels)
+        return torch.einsum("ncq,ocq->no", patches, conv.weight.flatten(2)) + conv.bias  # (N, C) at the pixel
+
+    def at(self, inputs: HeadInputs, scenes: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+        """Raw output [N, Z, channels] at ``pixels`` [N, 2] (grid i, j) of scenes ``scenes`` [N]."""
+        x = self.pixel_features_at(inputs, scenes, pixels)
+        lidar_map = getattr(inputs, self.image, None) if self.lidar is not None else None
+        if lidar_map is not None:
+            x = self.lidar.add_at(x, lidar_map, scenes, pixels)
+        return self.columns(x).view(-1, self.z, self.channels)
 
 
 class OccupancyHead(ColumnHead):
     """FlashOcc's BEVOCCHead2D (channel-to-height): 3×3 conv, Linear(C, 2C) → Softplus → Linear(2C, Z·classes)."""
 
+    image = "returns"
+    returns_dilations = (1, 2)  # a return says where a surface is: a local view (2 m) is enough
+
     def __init__(self, config: DrivePIConfig) -> None:
         super().__init__(config, config.num_classes)
         c = config.bev_channels
         self.predicter = nn.Sequential(nn.Linear(c, 2 * c), nn.Softplus(), nn.Linear(2 * c, self.z * self.channels))
+        if config.use_voxel_returns:
+            self.lidar = LidarBranch(self.z, config.returns_channels, c, self.returns_dilations)
 
     @property
     def columns(self) -> nn.Module:
@@ -181,8 +247,14 @@ class FlowHead(ColumnHead):
     """Per-voxel (vx, vy): an MLP on the same upsampled features, channel-to-height like the occupancy head.
 
     It reads F_out unless ``flow_reads_neck``: on the neck it fits the training scenes better but held-out
-    mAVE is worse (docs/training.md, runs 12 and 16).
+    mAVE is worse (docs/training.md, runs 12 and 16). With ``motion_time_bins`` its LiDAR branch reads the
+    motion image (``encoder.motion_image``; dilations 1 … 16, a 26 m view, so a pixel sees where its object
+    was sweep by sweep — for a 10 m trailer moving along its length that is only at its ends): F_out told it
+    that cars move, not which ones (docs/training.md, runs 19 and 20).
     """
+
+    image = "motion"
+    motion_dilations = (1, 2, 4, 8, 16)
 
     def __init__(self, config: DrivePIConfig) -> None:
         super().__init__(config, 2)
@@ -190,6 +262,8 @@ class FlowHead(ColumnHead):
         self.static_weight = config.flow_static_weight
         self.reads_neck = config.flow_reads_neck
         self.mlp = nn.Sequential(nn.Linear(c, 2 * c), nn.SiLU(), nn.Linear(2 * c, self.z * self.channels))
+        if config.motion_time_bins:
+            self.lidar = LidarBranch(config.motion_time_bins, config.motion_channels, c, self.motion_dilations)
 
     @property
     def columns(self) -> nn.Module:

@@ -95,6 +95,9 @@ class TrainConfig:
     heads_scenes: int = 1200
     heads_batch_size: int = 4
     heads_parts: list[str] = field(default_factory=lambda: ["neck", "occupancy", "flow"])  # what the heads stage trains
+    # The share of the heads stage's scenes whose motion image keeps its newest bin alone, as a frame of one sweep
+    # (nuScenes' keyframe as served) gives it: the flow head learns not to read motion into a missing history.
+    single_sweep_share: float = 0.2
     # The plan stage: the planner alone, from cached prefixes; half of each step's scenes are turns.
     plan_scenes: int = 1200
     plan_batch_size: int = 16
@@ -108,9 +111,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not self.heads_parts or set(self.heads_parts) - {"neck", "occupancy", "flow"}:
             raise ValueError(f"heads_parts: {self.heads_parts} must be some of neck, occupancy, flow")
-        unknown = set(self.steps) - set(STAGES)
-        if unknown:
-            raise ValueError(f"steps: unknown stages {sorted(unknown)}; expected some of {list(STAGES)}")
+        for name, given in (("steps", self.steps), ("lr", self.lr)):
+            unknown = set(given) - set(STAGES)
+            if unknown:
+                raise ValueError(f"{name}: unknown stages {sorted(unknown)}; expected some of {list(STAGES)}")
         try:
             device = torch.device(self.device)
         except RuntimeError:
@@ -302,7 +306,9 @@ class PrefixCache:
             prefix = model.encode(sample.batch)
             nearby = model.describe_surroundings(prefix)  # the caption's head-written part, fixed while the heads are
             tensors = {"vision_hidden": prefix.vision_hidden, "ego": prefix.ego, "ego_mask": prefix.ego_mask,
-                       "command": prefix.command, **({"bev": prefix.bev} if prefix.bev is not None else {})}
+                       "command": prefix.command,
+                       **{name: t for name, t in (("bev", prefix.bev), ("motion", prefix.motion), ("returns", prefix.returns))
+                          if t is not None}}
             for layer, (k, v) in enumerate(zip(prefix.keys, prefix.values)):
                 tensors[f"keys.{layer}"], tensors[f"values.{layer}"] = k, v
             partial = self.path(index).with_suffix(".partial")
@@ -349,7 +355,14 @@ class PrefixCache:
             t = {name: handle.get_tensor(name).to(device) for name in handle.keys()}
         layers = range(sum(name.startswith("keys.") for name in t))
         return PrefixState([t[f"keys.{i}"] for i in layers], [t[f"values.{i}"] for i in layers], t["vision_hidden"],
-                           t["ego"], t["ego_mask"], t["command"], t.get("bev"))
+                           t["ego"], t["ego_mask"], t["command"], t.get("bev"), t.get("motion"), t.get("returns"))
+
+
+def without_history(motion: torch.Tensor, scenes: np.ndarray) -> torch.Tensor:
+    """Motion images [B, T, X, Y] with every bin but the newest emptied in ``scenes`` (bool [B])."""
+    motion = motion.clone()
+    motion[torch.from_numpy(scenes).to(motion.device), 1:] = 0
+    return motion
 
 
 def heads_caption(record: dict, nearby: str) -> dict:
@@ -572,6 +585,8 @@ class Trainer:
                 terms = dict((forward or model)(prefix, targets=targets).losses)
             elif stage == "heads":
                 prefix, labels, flow = samples
+                if prefix.motion is not None:
+                    prefix.motion = without_history(prefix.motion, rng.random(prefix.batch_size) < config.single_sweep_share)
                 heads = [name for name in ("occupancy", "flow") if name in config.heads_parts or
                          (name == "occupancy" and "neck" in config.heads_parts)]  # the neck learns through occupancy
                 terms = dict((forward or model)(prefix, targets=DenseTargets(labels, flow, None), loss_heads=heads).losses)
@@ -635,6 +650,11 @@ class Trainer:
             cache.build(self.model, config.seed + 1, count, config.loader_workers, processes)
         if "heads" in stages:
             cache.build_truth(config.seed + 1, config.heads_scenes, config.loader_workers, processes)
+        first = cache.load(0, self.model.device)
+        for name, wanted in (("motion", self.model.config.motion_time_bins), ("returns", self.model.config.use_voxel_returns)):
+            if wanted and getattr(first, name) is None:
+                raise ValueError(f"{cache.directory}: the prefix cache holds no {name} images, which this model's "
+                                 "heads read; build it again in a new --out")
         scene_qa, scene_steps = zip(*(cache.load_records(index) for index in range(count)))
         if "text" in stages:
             counts = np.zeros(len(prompts.ACTIONS))

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from drivepi.clients.wire import CLASSES, FREE_LABEL
+from drivepi.clients.wire import FREE_LABEL
 from drivepi.model import prompts
 from drivepi.model.checkpoint import DEFAULT_DIR, build_model
 from drivepi.model.config import DrivePIConfig
@@ -40,7 +40,7 @@ def test_heads_at_a_few_voxels_equal_the_whole_map(model, two_scenes):
     for name in ("occupancy", "flow"):
         head = model.heads[name]
         full = head(inputs)[scenes, voxels[:, 0], voxels[:, 1]]  # (N, Z, channels)
-        assert torch.allclose(head.at(head.source(inputs), scenes, voxels[:, :2]), full, atol=1e-4, rtol=1e-4), name
+        assert torch.allclose(head.at(inputs, scenes, voxels[:, :2]), full, atol=1e-4, rtol=1e-4), name
     labels, flow = model.dense_heads(two_scenes)
     readout = model.read_voxels(inputs, scenes, voxels)
     index = (scenes, *voxels.T)
@@ -106,21 +106,36 @@ def test_the_writer_puts_the_plan_after_its_cue(model):
 
 
 
+def greedy_answer(model, writer: AnswerWriter, logits: torch.Tensor) -> str:
+    """Greedy tokens from the writer with the same ``logits`` [V] at every step, to the end of the answer."""
+    text = SequenceText(model.tokenizer, SamplingParams(max_new_tokens=60), model.layout.stop_ids)
+    sampler = TokenSampler(SamplingParams())
+    while text.finish_reason is None:
+        text.add(writer.next(sampler, logits))
+        writer.observe(text.text)
+        logits = torch.full_like(logits, -10.0)
+        logits[model.layout.end_id] = 0.0  # after the first token the text would stop: the writer fills in
+    return text.text
+
+
 def test_a_class_answer_names_the_object_and_velocity_the_heads_find_there(model):
-    """The text says whether an object is there; which one it is and how it moves come from the heads."""
+    """Free or an object, which object and how it moves: all the heads' at the asked voxel."""
+    free, brace = (model.tokenizer(piece, add_special_tokens=False).input_ids[0] for piece in ("free", "{"))
+    leaning_free = torch.full((len(model.tokenizer),), -5.0)
+    leaning_free[free], leaning_free[brace] = 3.0, 1.0
     facts = RowFacts([(1.0, 0.0)] * 6, label=3, flow=(1.234, -0.5), named=3)
-    text = SequenceText(model.tokenizer, SamplingParams(max_new_tokens=200), model.layout.stop_ids)
-    writer = AnswerWriter(model.tokenizer, facts)
-    feed(model, writer, text, "{label:")
-    drain(writer, text)
-    assert prompts.parse_class(text.text) == prompts.ClassAnswer(3, 1.23, -0.5)
-    assert text.text == head_answer_text("class", facts)
-    # The head thinks the voxel free but the text said an object: it names the head's likeliest object.
-    text = SequenceText(model.tokenizer, SamplingParams(max_new_tokens=200), model.layout.stop_ids)
-    writer = AnswerWriter(model.tokenizer, RowFacts([], label=FREE_LABEL, flow=(0.0, 0.0), named=7))
-    feed(model, writer, text, "{label:")
-    drain(writer, text)
-    assert prompts.parse_class(text.text) == prompts.ClassAnswer(CLASSES.index("pedestrian"), 0.0, 0.0)
+    answer = greedy_answer(model, AnswerWriter(model.tokenizer, facts), leaning_free)
+    assert prompts.parse_class(answer) == prompts.ClassAnswer(3, 1.23, -0.5)
+    assert answer == head_answer_text("class", facts)
+    # The head thinks the voxel free and the text leans to an object: the answer is the head's "free".
+    leaning_object = torch.full_like(leaning_free, -5.0)
+    leaning_object[free], leaning_object[brace] = 1.0, 3.0
+    facts = RowFacts([], label=FREE_LABEL, flow=(0.0, 0.0), named=7)
+    assert greedy_answer(model, AnswerWriter(model.tokenizer, facts), leaning_object) == "free"
+    # An answer that does not start like a class answer ("Yes.") is left to the text.
+    yes = torch.full((len(model.tokenizer),), -5.0)
+    yes[model.tokenizer("Yes", add_special_tokens=False).input_ids[0]] = 3.0
+    assert greedy_answer(model, AnswerWriter(model.tokenizer, facts), yes).startswith("Yes")
 
 
 def test_the_heads_answers_and_the_plans_action():

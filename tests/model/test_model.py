@@ -231,10 +231,12 @@ NO_GRAD_EXPECTED: set[str] = {"grounding.probe.weight", "grounding.probe.bias"}
 def waits_for_its_zero_output(name: str) -> bool:
     """Parts added at zero (the head readouts' and the adapter's output layers): the layers before them get a
     gradient only once the output layer has moved off zero, which one backward pass does not do; the answer
-    context reads the answer slot's (zero) output; a dense neck block's layers wait for its last conv."""
+    context reads the answer slot's (zero) output; a dense neck block's layers wait for its last conv, and a
+    head's LiDAR branch for its projection."""
     return (name.startswith(("head_readout.mlp.0.", "answer_slot.mlp.0.", "answer_context."))
             or (name.startswith("text_adapter.") and ".down." in name)
-            or (name.startswith("dense_neck.blocks.") and ".out." not in name))
+            or (name.startswith("dense_neck.blocks.") and ".out." not in name)
+            or (".lidar." in name and name.startswith("heads.") and ".lidar.projection." not in name))
 
 
 def test_gradients_reach_every_trainable_part(model, scenes):

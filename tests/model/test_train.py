@@ -235,6 +235,21 @@ def test_train_command_rejects_unknown_stages(tmp_path):
     assert result.returncode != 0 and "warmup" in result.stderr
 
 
+@pytest.mark.parametrize(("rates", "message"), [("heads=fast", "'heads=fast' is not STAGE=RATE"),
+                                                ("heads=0", "must be positive"), ("warmup=1e-3", "warmup")])
+def test_train_command_names_a_bad_learning_rate(tmp_path, rates, message):
+    result = subprocess.run([sys.executable, "-c", "from drivepi.service.cli import main; main()", "train", "--out",
+                             str(tmp_path), "--lr", rates], capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0 and message in result.stderr
+
+
+def test_learning_rates_are_read_by_stage():
+    from drivepi.model.cli import parse_rates
+
+    assert parse_rates("heads=3e-4, plan=1e-4") == {"heads": 3e-4, "plan": 1e-4}
+    assert parse_rates("") == {}
+
+
 def test_train_command_trains_on_the_named_device(tmp_path, small_checkpoint):
     command = [sys.executable, "-c", "from drivepi.service.cli import main; main()", "train", "--out", str(tmp_path / "run"),
                "--init", str(small_checkpoint), "--steps", "encoder=1", "--batch-size", "1", "--loader-workers", "0"]

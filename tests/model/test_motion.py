@@ -1,0 +1,97 @@
+"""The heads' LiDAR branches: the motion image (flow), the voxel returns (occupancy), and what carries them."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
+from drivepi.model.checkpoint import DEFAULT_DIR, load_model
+from drivepi.model.drivepi import PrefixState
+from drivepi.model.encoder import motion_image, voxel_returns
+from drivepi.model.preprocess import SceneBatch, preprocess
+from drivepi.model.train import PrefixCache, without_history
+
+# Corners (where the convolutions pad), the ego's cells, a few inside.
+VOXELS = [[0, 0, 3], [199, 199, 15], [199, 0, 9], [100, 100, 2], [63, 131, 6], [150, 40, 1]]
+
+
+def cell(x: float, y: float) -> tuple[int, int]:
+    return int((x - RANGE_MIN[0]) // VOXEL_SIZE), int((y - RANGE_MIN[1]) // VOXEL_SIZE)
+
+
+def batch_of(points: list[list[float]]) -> SceneBatch:
+    empty = torch.zeros(1, 0)
+    return SceneBatch(torch.tensor(points), torch.zeros(len(points), dtype=torch.long), empty, empty, empty, empty,
+                      torch.zeros(1, 5), torch.zeros(1, dtype=torch.bool), torch.zeros(1, dtype=torch.long))
+
+
+def test_the_motion_image_puts_each_sweep_where_the_object_was_then():
+    # A car moving +x at 10 m/s (its older sweeps behind it), a static pole, a road return, one point off the map.
+    car = [[10.1 - 10 * lag, 5.1, 1.0, 30.0, lag] for lag in (0.0, 0.15, 0.45)]
+    pole = [[-5.9, -2.9, 2.0, 20.0, lag] for lag in (0.0, 0.25, 0.45)]
+    points = car + pole + [[3.0, 3.0, 0.02, 40.0, 0.0], [45.0, 0.0, 1.0, 10.0, 0.0]]
+    image = motion_image(batch_of(points), (200, 200), 5, 0.5)
+    assert image.shape == (1, 5, 200, 200) and image.dtype == torch.uint8
+    assert image[0, 0][cell(10.1, 5.1)] == 1 and image[0, 1][cell(8.6, 5.1)] == 1 and image[0, 4][cell(5.6, 5.1)] == 1
+    for t in (0, 2, 4):
+        assert image[0, t][cell(-5.9, -2.9)] == 1  # the static world lands in one column in every bin
+    assert image.sum() == 6  # the road return and the point off the map are not in it
+
+
+def test_the_voxel_returns_count_the_newest_sweep_in_its_voxels():
+    points = [[10.1, 5.1, 0.1, 30.0, 0.0], [10.1, 5.1, 0.15, 30.0, 0.0], [10.1, 5.1, 2.3, 30.0, 0.0],
+              [10.1, 5.1, 2.3, 30.0, 0.05],  # an older sweep: not counted
+              [-20.3, 33.0, -0.7, 10.0, 0.0], [0.0, 0.0, 7.0, 10.0, 0.0]]  # the lowest voxel; above the grid
+    returns = voxel_returns(batch_of(points), (200, 200, 16))
+    assert returns.shape == (1, 16, 200, 200) and returns.dtype == torch.uint8
+    i, j = cell(10.1, 5.1)
+    assert returns[0, 2, i, j] == 2 and returns[0, 8, i, j] == 1  # z 0.1, 0.15 → voxel 2; z 2.3 → voxel 8
+    assert returns[0, 0][cell(-20.3, 33.0)] == 1
+    assert returns.sum() == 4
+
+
+def test_without_history_keeps_the_newest_bin_of_the_chosen_scenes():
+    motion = torch.ones(3, 5, 4, 4, dtype=torch.uint8)
+    kept = without_history(motion, np.array([False, True, False]))
+    assert kept[1, 0].all() and not kept[1, 1:].any() and kept[[0, 2]].all()
+    assert motion.all()  # the cached tensor is not changed in place
+
+
+def test_heads_given_branches_start_as_they_were_and_their_voxels_read_as_the_map(tmp_path, scenes):
+    before = load_model(DEFAULT_DIR, motion_time_bins=0, use_voxel_returns=False)  # a checkpoint without branches
+    before.save_pretrained(tmp_path)
+    net = load_model(tmp_path, motion_time_bins=5, use_voxel_returns=True)
+    batch = preprocess(scenes[:2], net.config)
+    prefix, plain = net.encode(batch), before.encode(batch)
+    assert prefix.motion.shape == (2, 5, 200, 200) and prefix.returns.shape == (2, 16, 200, 200)
+    assert plain.motion is None and plain.returns is None
+    for new, old in zip(net.dense_heads(prefix), before.dense_heads(plain)):
+        assert torch.equal(new, old)  # zero projections: the same occupancy and flow
+    with torch.no_grad():
+        for name in ("flow", "occupancy"):
+            net.heads[name].lidar.projection.weight.normal_(std=0.05)
+    fresh = PrefixState.concat([prefix.select(0), prefix.select(1)])  # select and concat carry the images
+    assert torch.equal(fresh.motion, prefix.motion) and torch.equal(fresh.returns, prefix.returns)
+    inputs = net.head_inputs(fresh)
+    labels, flow = net.dense_heads(fresh)
+    assert not torch.allclose(flow, before.dense_heads(plain)[1])  # now they read the branches
+    voxels, rows = torch.tensor(VOXELS), torch.tensor([0, 1] * (len(VOXELS) // 2))
+    for name in ("flow", "occupancy"):
+        head = net.heads[name]
+        full = head(inputs)[rows, voxels[:, 0], voxels[:, 1]]
+        assert torch.allclose(head.at(inputs, rows, voxels[:, :2]), full, atol=1e-4, rtol=1e-4), name
+
+
+def test_the_prefix_cache_keeps_the_lidar_images(tmp_path, scenes):
+    from safetensors.torch import save_file
+
+    net = load_model(DEFAULT_DIR, motion_time_bins=5, use_voxel_returns=True)
+    prefix = net.encode(preprocess(scenes[:1], net.config))
+    cache = PrefixCache(tmp_path)
+    tensors = {"vision_hidden": prefix.vision_hidden, "ego": prefix.ego, "ego_mask": prefix.ego_mask,
+               "command": prefix.command, "bev": prefix.bev, "motion": prefix.motion, "returns": prefix.returns,
+               **{f"keys.{i}": k for i, k in enumerate(prefix.keys)}, **{f"values.{i}": v for i, v in enumerate(prefix.values)}}
+    save_file({name: t.contiguous() for name, t in tensors.items()}, str(cache.path(0)))
+    loaded = cache.load(0, torch.device("cpu"))
+    assert torch.equal(loaded.motion, prefix.motion) and torch.equal(loaded.returns, prefix.returns)
