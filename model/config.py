@@ -38,13 +38,16 @@ _LLM_PRESETS: dict[str, dict[str, Any]] = {
 _VISION_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(bev_channels=64, camera_channels=48, image_size=[96, 176], use_bev_skip=True,
                          use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
-                         use_spatial_plan=True, dense_neck_blocks=4, motion_time_bins=5),
+                         use_spatial_plan=True, dense_neck_blocks=4, motion_time_bins=5,
+                         use_voxel_returns=True),
     "qwen2.5-0.5b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
                          use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
-                         use_spatial_plan=True, dense_neck_blocks=4, motion_time_bins=5),
+                         use_spatial_plan=True, dense_neck_blocks=4, motion_time_bins=5,
+                         use_voxel_returns=True),
     "qwen2.5-3b": dict(bev_channels=128, camera_channels=64, image_size=[256, 704], use_bev_skip=True,
                          use_feature_grounding=True, use_head_grounding=True, text_adapter_rank=16,
-                         use_spatial_plan=True, dense_neck_blocks=4, motion_time_bins=5),
+                         use_spatial_plan=True, dense_neck_blocks=4, motion_time_bins=5,
+                         use_voxel_returns=True),
 }
 
 PRESETS = tuple(_LLM_PRESETS)

@@ -70,7 +70,8 @@ def test_forward_output_and_loss_terms(model, scenes):
         # The heads read what the forward gives them (F_out, and the dense neck's map of it), and say what the
         # serving path says.
         dense = None if model.dense_neck is None else model.dense_neck(out.features, encode(model, scenes[:1]).bev)
-        inputs = HeadInputs(out.features, batch.ego, batch.ego_mask, batch.command, dense)
+        inputs = HeadInputs(out.features, batch.ego, batch.ego_mask, batch.command, dense,
+                            **model.lidar_maps(model.lidar_images(batch)))
         labels = model.heads["occupancy"].decode(model.heads["occupancy"](inputs), inputs)
         assert torch.equal(labels, model.dense_heads(encode(model, scenes[:1]))[0])
         targets = DenseTargets(labels.long(), torch.zeros(1, *GRID_SHAPE, 2), torch.zeros(1, 6, 2))
