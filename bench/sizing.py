@@ -81,6 +81,12 @@ async def measure_scene(model, seed: int) -> dict:
         engine.stop()
     kv = sum(t.numel() * t.element_size() for t in (*prefix.keys, *prefix.values))
     heads = sum(a.nbytes for a in (entry.occupancy, entry.flow) if a is not None)
+
+    def size(tensors) -> int:
+        return sum(t.numel() * t.element_size() for t in tensors if t is not None)
+
+    maps = () if prefix.heads is None else (prefix.heads.features, prefix.heads.dense, prefix.heads.motion,
+                                            prefix.heads.returns)
     return {
         "scene_body_bytes": len(body),
         "lidar_points": 0 if scene.lidar_points is None else int(len(scene.lidar_points)),
@@ -93,6 +99,8 @@ async def measure_scene(model, seed: int) -> dict:
         "kv_bytes_per_token": kv // prefix.length,
         "vision_hidden_bytes": prefix.vision_hidden.numel() * prefix.vision_hidden.element_size(),
         "bev_bytes": 0 if prefix.bev is None else prefix.bev.numel() * prefix.bev.element_size(),
+        "lidar_image_bytes": size((prefix.motion, prefix.returns)),
+        "head_map_bytes": size(maps),
         "heads_bytes": heads,
         "preprocess_s": round(preprocess_s, 3),
         "prefill_s": round(prefill_s, 3),
@@ -136,8 +144,10 @@ def table(results: list[dict]) -> str:
         ("**cached scene, all of it**", lambda r: f"**{r['entry_bytes'] / MIB:.2f} MiB**"),
         ("… preprocessed scene (at upload)", lambda r: f"{r['uploaded_entry_bytes'] / MIB:.2f} MiB"),
         ("… prefix KV", lambda r: f"{r['kv_bytes'] / MIB:.2f} MiB"),
-        ("… vision hidden states + ego", lambda r: f"{(r['prefix_bytes'] - r['kv_bytes'] - r['bev_bytes']) / MIB:.2f} MiB"),
+        ("… vision hidden states + ego", lambda r: f"{(r['prefix_bytes'] - r['kv_bytes'] - r['bev_bytes'] - r['lidar_image_bytes'] - r['head_map_bytes']) / MIB:.2f} MiB"),
         ("… F_bev for the heads (use_bev_skip)", lambda r: f"{r['bev_bytes'] / MIB:.2f} MiB"),
+        ("… LiDAR images for the heads' branches", lambda r: f"{r['lidar_image_bytes'] / MIB:.2f} MiB"),
+        ("… head maps, kept once asked (F_out, neck, LiDAR branches)", lambda r: f"{r['head_map_bytes'] / MIB:.2f} MiB"),
         ("… occupancy + flow", lambda r: f"{r['heads_bytes'] / MIB:.2f} MiB"),
         ("KV per token (per running answer: prefix copy + its tokens)", lambda r: f"{r['kv_bytes_per_token'] / 1024:.1f} KiB"),
         ("upload preprocessing", lambda r: f"{r['preprocess_s']:.2f} s"),
