@@ -79,11 +79,11 @@ async def measure_scene(model, seed: int) -> dict:
         entry = engine.cache.get(sid, count=False)
     finally:
         engine.stop()
-    kv = sum(t.numel() * t.element_size() for t in (*prefix.keys, *prefix.values))
-    heads = sum(a.nbytes for a in (entry.occupancy, entry.flow) if a is not None)
-
     def size(tensors) -> int:
         return sum(t.numel() * t.element_size() for t in tensors if t is not None)
+
+    kv = size((*prefix.keys, *prefix.values))
+    heads = sum(a.nbytes for a in (entry.occupancy, entry.flow) if a is not None)
 
     maps = () if prefix.heads is None else (prefix.heads.features, prefix.heads.dense, prefix.heads.motion,
                                             prefix.heads.returns)
@@ -97,9 +97,9 @@ async def measure_scene(model, seed: int) -> dict:
         "prefix_bytes": prefix.nbytes,
         "kv_bytes": kv,
         "kv_bytes_per_token": kv // prefix.length,
-        "vision_hidden_bytes": prefix.vision_hidden.numel() * prefix.vision_hidden.element_size(),
-        "bev_bytes": 0 if prefix.bev is None else prefix.bev.numel() * prefix.bev.element_size(),
-        "lidar_image_bytes": size((prefix.motion, prefix.returns)),
+        "vision_hidden_bytes": size((prefix.vision_hidden,)),
+        "bev_bytes": size((prefix.bev,)),
+        "lidar_image_bytes": size(prefix.lidar_images.values()),
         "head_map_bytes": size(maps),
         "heads_bytes": heads,
         "preprocess_s": round(preprocess_s, 3),

@@ -172,12 +172,11 @@ def parse_overrides(text: str) -> dict[str, object]:
 
 
 def run_train(args: argparse.Namespace) -> None:
-    from .train import TrainConfig, Trainer
+    from .train import DEFAULT_LR, TrainConfig, Trainer
 
     try:
-        defaults = TrainConfig.__dataclass_fields__["lr"].default_factory()  # type: ignore[misc]
         config = TrainConfig(out_dir=args.out, init=args.init, init_overrides=parse_overrides(args.init_set),
-                             seed=args.seed, steps=parse_steps(args.steps), lr={**defaults, **parse_rates(args.lr)},
+                             seed=args.seed, steps=parse_steps(args.steps), lr={**DEFAULT_LR, **parse_rates(args.lr)},
                              batch_size=args.batch_size, questions_per_scene=args.questions,
                              checkpoint_every=args.checkpoint_every, threads=args.threads, device=args.device,
                              loader_workers=args.loader_workers, text_scenes=args.text_scenes,

@@ -128,6 +128,11 @@ class PrefixState:
               for name in ("bev", "motion", "returns")),
         )
 
+    @property
+    def lidar_images(self) -> dict[str, torch.Tensor | None]:
+        """The LiDAR images the heads' branches read, by field (as :meth:`DrivePI.lidar_images` makes them)."""
+        return {"motion": self.motion, "returns": self.returns}
+
     def cache(self) -> DynamicCache:
         """A fresh KV cache holding a *copy* of the prefix: forward mutates the cache it is given."""
         return DynamicCache(ddp_cache_data=[(k.clone(), v.clone()) for k, v in zip(self.keys, self.values)])
@@ -347,7 +352,7 @@ class DrivePI(PreTrainedModel):
         features = self.bev_decoder(prefix.vision_hidden, prefix.bev)
         dense = None if self.dense_neck is None else self.dense_neck(features, prefix.bev)
         inputs = HeadInputs(features, prefix.ego, prefix.ego_mask, prefix.command, dense,
-                            **self.lidar_maps({"motion": prefix.motion, "returns": prefix.returns}))
+                            **self.lidar_maps(prefix.lidar_images))
         if not torch.is_grad_enabled():
             prefix.heads = inputs
         return inputs
@@ -565,7 +570,7 @@ class DrivePI(PreTrainedModel):
         groups = [] if text_ids is None else [text_ids] if isinstance(text_ids, torch.Tensor) else list(text_ids)
         slots = [answer_slots] if isinstance(answer_slots, torch.Tensor) or answer_slots is None else list(answer_slots)
         if isinstance(scenes, PrefixState):
-            prefix, bev, images = scenes, scenes.bev, {"motion": scenes.motion, "returns": scenes.returns}
+            prefix, bev, images = scenes, scenes.bev, scenes.lidar_images
             features = self.bev_decoder(scenes.vision_hidden, bev)
         else:
             images = self.lidar_images(scenes)

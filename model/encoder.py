@@ -9,6 +9,8 @@ The two BEV maps are concatenated and fused by convolutions into F_bev [B, C, X,
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -161,6 +163,17 @@ class BEVEncoder(nn.Module):
         return self.fuse(torch.cat([lidar, camera], dim=1))
 
 
+def _count_image(flat: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    """uint8 counts of the flat indices ``flat`` into an image of ``shape``, saturating at 255."""
+    counts = torch.bincount(flat, minlength=math.prod(shape))
+    return counts.clamp(max=255).to(torch.uint8).view(shape)
+
+
+def _grid_index(points: torch.Tensor, axis: int) -> torch.Tensor:
+    """The occupancy-grid index of each point along ``axis`` (may fall outside the grid)."""
+    return torch.floor((points[:, axis] - RANGE_MIN[axis]) / VOXEL_SIZE).long()
+
+
 MOTION_Z_MIN, MOTION_Z_MAX = 0.3, 3.0  # m above the road: what agents are hit at, not the road itself
 
 
@@ -171,15 +184,13 @@ def motion_image(batch: SceneBatch, grid: tuple[int, int], time_bins: int, max_t
     agent moves across bins: the flow head reads its track at the grid's own 0.4 m (F_bev's cells are 0.8 m,
     and the LLM's tokens coarser). Counts saturate at 255; a frame of one sweep fills bin 0 alone.
     """
-    points, b = batch.points, batch.batch_size
-    ix = torch.floor((points[:, 0] - RANGE_MIN[0]) / VOXEL_SIZE).long()
-    iy = torch.floor((points[:, 1] - RANGE_MIN[1]) / VOXEL_SIZE).long()
+    points = batch.points
+    ix, iy = _grid_index(points, 0), _grid_index(points, 1)
     t = (points[:, 4] / max_time_lag * time_bins).long()
     keep = ((ix >= 0) & (ix < grid[0]) & (iy >= 0) & (iy < grid[1]) & (points[:, 2] >= MOTION_Z_MIN)
             & (points[:, 2] < MOTION_Z_MAX) & (t >= 0) & (t < time_bins))
     flat = ((batch.point_batch[keep] * time_bins + t[keep]) * grid[0] + ix[keep]) * grid[1] + iy[keep]
-    counts = torch.bincount(flat, minlength=b * time_bins * grid[0] * grid[1])
-    return counts.clamp(max=255).to(torch.uint8).view(b, time_bins, grid[0], grid[1])
+    return _count_image(flat, (batch.batch_size, time_bins, grid[0], grid[1]))
 
 
 NEWEST_SWEEP_LAG = 0.025  # s: the keyframe's own sweep (time lag 0), not the older ones 0.05 s apart
@@ -192,12 +203,11 @@ def voxel_returns(batch: SceneBatch, grid: tuple[int, int, int]) -> torch.Tensor
     bins heights over 0.8 m cells, and the LLM's tokens are coarser still). The newest sweep alone, so a
     moving object is not smeared and a one-sweep frame (a nuScenes keyframe) reads as a ten-sweep one does.
     """
-    points, b = batch.points, batch.batch_size
-    index = [torch.floor((points[:, axis] - RANGE_MIN[axis]) / VOXEL_SIZE).long() for axis in range(3)]
+    points = batch.points
+    index = [_grid_index(points, axis) for axis in range(3)]
     keep = points[:, 4] < NEWEST_SWEEP_LAG
     for axis, n in enumerate(grid):
         keep &= (index[axis] >= 0) & (index[axis] < n)
     ix, iy, iz = (i[keep] for i in index)
     flat = ((batch.point_batch[keep] * grid[2] + iz) * grid[0] + ix) * grid[1] + iy
-    counts = torch.bincount(flat, minlength=b * grid[2] * grid[0] * grid[1])
-    return counts.clamp(max=255).to(torch.uint8).view(b, grid[2], grid[0], grid[1])
+    return _count_image(flat, (batch.batch_size, grid[2], grid[0], grid[1]))

@@ -169,10 +169,14 @@ class ColumnHead(DenseHead):
         """The branch's map of a scene's LiDAR image (None without a branch or an image)."""
         return None if self.lidar is None or image is None else self.lidar.map(image)
 
+    def read_lidar_map(self, inputs: HeadInputs) -> torch.Tensor | None:
+        """The branch's map as ``inputs`` carry it (None without a branch or a map)."""
+        return getattr(inputs, self.image, None) if self.lidar is not None else None
+
     def pixel_features(self, inputs: HeadInputs) -> torch.Tensor:
         """What the per-pixel MLP reads, [B, C, X·s, Y·s]."""
         x = self.final_conv(self.upsample(self.source(inputs)))
-        lidar_map = getattr(inputs, self.image, None) if self.lidar is not None else None
+        lidar_map = self.read_lidar_map(inputs)
         return x if lidar_map is None else self.lidar.add(x, lidar_map)
 
     def forward(self, inputs: HeadInputs) -> torch.Tensor:
@@ -207,7 +211,7 @@ class ColumnHead(DenseHead):
     def at(self, inputs: HeadInputs, scenes: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
         """Raw output [N, Z, channels] at ``pixels`` [N, 2] (grid i, j) of scenes ``scenes`` [N]."""
         x = self.pixel_features_at(inputs, scenes, pixels)
-        lidar_map = getattr(inputs, self.image, None) if self.lidar is not None else None
+        lidar_map = self.read_lidar_map(inputs)
         if lidar_map is not None:
             x = self.lidar.add_at(x, lidar_map, scenes, pixels)
         return self.columns(x).view(-1, self.z, self.channels)

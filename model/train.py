@@ -68,6 +68,9 @@ STAGE_TASKS = {"encoder": frozenset({"dense"}), "align": frozenset({"caption"}),
                "heads": frozenset({"dense"}), "plan": frozenset({"dense"}), "text": ALL_TASKS - {"dense"}}
 
 
+DEFAULT_LR = {"encoder": 2e-3, "align": 1e-3, "finetune": 1e-3, "heads": 1e-3, "plan": 1e-3, "text": 1e-3}
+
+
 @dataclass
 class TrainConfig:
     """One training run; saved beside its checkpoints so ``resume`` continues the same run."""
@@ -78,8 +81,7 @@ class TrainConfig:
     seed: int = 0
     steps: dict[str, int] = field(default_factory=lambda: {"encoder": 300, "align": 30, "finetune": 470})
     batch_size: int = 2
-    lr: dict[str, float] = field(default_factory=lambda: {"encoder": 2e-3, "align": 1e-3, "finetune": 1e-3, "heads": 1e-3,
-                                                          "plan": 1e-3, "text": 1e-3})
+    lr: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_LR))  # peak rate by stage
     warmup_steps: int = 20
     weight_decay: float = 0.01
     grad_clip: float = 1.0
