@@ -41,10 +41,11 @@ from .grounding import (
     HeadFacts,
     HeadReadout,
     PositionGrounding,
+    SceneAccount,
     TextAdapter,
     VoxelReadout,
     ZeroLinear,
-    describe_surroundings,
+    describe_scene,
 )
 from .heads import (
     ActionDiffusionHead,
@@ -379,10 +380,11 @@ class DrivePI(PreTrainedModel):
         labels, flow = self.dense_heads(prefix)
         return HeadOutputs(occupancy=labels, flow=flow, trajectory=self.plan(prefix, num_samples, seed))
 
-    def describe_surroundings(self, prefix: PrefixState) -> str:
-        """A caption's "Nearby: …" part from one scene's occupancy and flow (what its routes return)."""
+    def describe_scene(self, prefix: PrefixState) -> SceneAccount:
+        """A caption's account of one scene (road layout, "Nearby: …") from its occupancy and flow (what its
+        routes return)."""
         labels, flow = self.dense_heads(prefix)
-        return describe_surroundings(labels[0].cpu().numpy(), flow[0].cpu().numpy())
+        return describe_scene(labels[0].cpu().numpy(), flow[0].cpu().numpy())
 
     def read_voxels(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor) -> VoxelReadout:
         """The occupancy and flow heads at ``voxels`` [N, 3] of scenes ``scenes`` [N]: what their routes return there."""

@@ -199,7 +199,7 @@ def generate(model: DrivePI, prefix: PrefixState, question: str, params: Samplin
     logits, facts = model.start_answer(prefix, question_ids, cache, plan_seed(params))
     text = SequenceText(tokenizer, params, layout.stop_ids)
     sampler = TokenSampler(params)
-    writer = AnswerWriter(tokenizer, facts.row(0), describe=lambda: model.describe_surroundings(prefix))
+    writer = AnswerWriter(tokenizer, facts.row(0), describe=lambda: model.describe_scene(prefix))
     while True:
         token = writer.next(sampler, logits)
         piece = text.add(token)

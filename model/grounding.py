@@ -42,7 +42,13 @@ from . import prompts
 from .config import DrivePIConfig
 from .preprocess import EGO_FEATURES, NO_COMMAND
 from .projector import VoxelFeatureProjection, sincos_embedding
-from .world.dataengine import ACTION_PHRASES, LAYOUT_PHRASES, describe_occupancy, format_contents
+from .world.dataengine import (
+    ACTION_PHRASES,
+    LAYOUT_PHRASES,
+    describe_layout,
+    describe_occupancy,
+    format_contents,
+)
 from .world.ego import COMMAND_LATERAL, STOP_ACTION, STOP_DISTANCE
 
 # Typical magnitudes of vx, vy (m/s), ax, ay (m/s²) and yaw rate (rad/s), so inputs are O(1).
@@ -311,12 +317,14 @@ def written_spans(answer: str) -> list[tuple[str, bool]]:
 
 
 ACTION_CHOICES = tuple(f" {phrase}." for phrase in ACTION_PHRASES)
+LAYOUT_CHOICES = tuple(f" {phrase}." for phrase in LAYOUT_PHRASES.values())
+LAYOUTS = tuple(LAYOUT_PHRASES)  # LAYOUT_CHOICES' layouts, in order
 
 # Where a caption must say one of a few phrases: the model still picks, but only among them (as vLLM's
 # guided "choice" decoding), so a tiny LM cannot blend "four-way intersection" and "T-junction".
 CHOICES = (
     (re.compile(r"^The ego car is (?:driving at \d+\.\d m/s|standing still)$"),
-     tuple(f" {phrase}." for phrase in LAYOUT_PHRASES.values())),
+     LAYOUT_CHOICES),
     (re.compile(r"\. It should$"), ACTION_CHOICES),
 )
 
@@ -346,10 +354,11 @@ class AnswerWriter:
     """
 
     def __init__(self, tokenizer: PreTrainedTokenizerBase, facts: RowFacts,
-                 describe: Callable[[], str] | None = None) -> None:
-        """``describe`` gives the caption's account of the surroundings from the dense heads (run only when
-        an answer reaches "Nearby:", since it needs the whole occupancy map)."""
-        self.tokenizer, self.facts, self.describe = tokenizer, facts, describe
+                 describe: Callable[[], SceneAccount] | None = None) -> None:
+        """``describe`` gives the caption's account of the scene from the dense heads (run only when a caption
+        reaches its road layout, since it needs the whole occupancy map; once per answer)."""
+        self.tokenizer, self.facts, self._describe = tokenizer, facts, describe
+        self._account: SceneAccount | None = None
         self.pending: deque[int] = deque()
         self.written: set[str] = set()
         self.choice: tuple[str, tuple[str, ...]] | None = None  # (text so far in the choice, its options)
@@ -402,7 +411,7 @@ class AnswerWriter:
             start = self._choice_start
             so_far, options = text[start:], self.choice[1]
             self.choice = None if so_far in options else (so_far, options)
-            if self.choice is None and so_far in ACTION_CHOICES and self.describe is not None:
+            if self.choice is None and so_far in ACTION_CHOICES and self._describe is not None:
                 # The action closes the caption's own words: its surroundings follow at once, cue and all, so
                 # a tiny LM thrown by an action it would not have chosen cannot wander off before "Nearby:".
                 self._write(NEARBY_CUE, " " + NEARBY_CUE)
@@ -412,10 +421,12 @@ class AnswerWriter:
                 self.chosen.add(index)
                 if options is ACTION_CHOICES and self.facts.action is not None:
                     options = (options[self.facts.action],)  # the caption's action is the plan's, as the action answer's
+                elif options is LAYOUT_CHOICES and self._describe is not None:
+                    options = (options[LAYOUTS.index(self.account().layout)],)  # the road the occupancy head lays out
                 self.choice, self._choice_start = ("", options), len(text)
                 return
         cue = next((cue for cue, _ in WRITTEN if text.endswith(cue) and cue not in self.written), None)
-        if cue is None or (cue == NEARBY_CUE and self.describe is None) or (cue == LABEL_CUE and self.facts.named is None):
+        if cue is None or (cue == NEARBY_CUE and self._describe is None) or (cue == LABEL_CUE and self.facts.named is None):
             return
         self._write(cue)
 
@@ -432,13 +443,29 @@ class AnswerWriter:
         elif cue == SPEED_CUE:
             piece = f" {self.facts.ego_speed:.1f} m/s"
         else:
-            piece = " " + self.describe().removeprefix(NEARBY_CUE).lstrip()
+            piece = " " + self.account().surroundings.removeprefix(NEARBY_CUE).lstrip()
         self.pending.extend(self.tokenizer(piece, add_special_tokens=False).input_ids)
 
+    def account(self) -> SceneAccount:
+        """The dense heads' account of the scene, asked of ``describe`` once."""
+        if self._account is None:
+            assert self._describe is not None
+            self._account = self._describe()
+        return self._account
 
-def describe_surroundings(labels: np.ndarray, flow: np.ndarray) -> str:
-    """The caption's "Nearby: … In the grid: …" part as the occupancy and flow heads' maps of one scene say it."""
-    return format_contents(*describe_occupancy(labels, flow))
+
+@dataclass(frozen=True)
+class SceneAccount:
+    """What a caption says of a scene from its occupancy and flow heads' maps: the road layout (a
+    ``LAYOUT_PHRASES`` key) and the "Nearby: … In the grid: …" part."""
+
+    layout: str
+    surroundings: str
+
+
+def describe_scene(labels: np.ndarray, flow: np.ndarray) -> SceneAccount:
+    """A caption's account of one scene as its occupancy [X, Y, Z] and flow [X, Y, Z, 2] maps show it."""
+    return SceneAccount(describe_layout(labels), format_contents(*describe_occupancy(labels, flow)))
 
 
 def head_answer_text(task: str, facts: RowFacts, action: int | None = None) -> str | None:

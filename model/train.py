@@ -306,7 +306,7 @@ class PrefixCache:
                             prefetch_factor=2 if workers else None)
         for done, (index, sample) in enumerate(loader, 1):
             prefix = model.encode(sample.batch)
-            nearby = model.describe_surroundings(prefix)  # the caption's head-written part, fixed while the heads are
+            nearby = model.describe_scene(prefix).surroundings  # the caption's head-written part, fixed while the heads are
             tensors = {"vision_hidden": prefix.vision_hidden, "ego": prefix.ego, "ego_mask": prefix.ego_mask,
                        "command": prefix.command,
                        **{name: t for name, t in (("bev", prefix.bev), ("motion", prefix.motion), ("returns", prefix.returns))

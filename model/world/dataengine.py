@@ -218,6 +218,38 @@ def describe_occupancy(labels: np.ndarray, flow: np.ndarray, radius: float = 30.
             bool((labels == CLASSES.index("traffic_cone")).any()), bool((labels == CLASSES.index("barrier")).any()))
 
 
+# Reading a layout off a grid: a cross road shows as road reaching at least ARM_LENGTH beyond the main road's
+# band (its longest unbroken stretch), every metre of it holding ARM_MIN_AREA of road (a kerb's rounded corner reaches only its 3–7 m
+# radius). Chosen on the training world's true grids (95 % right there; the junction can lie beyond the grid).
+ARM_LENGTH = 9  # m
+ARM_MIN_AREA = 2.5  # m² of road per metre of offset
+
+
+def describe_layout(labels: np.ndarray) -> str:
+    """The road layout ("straight", "t_junction" or "intersection") as an occupancy grid shows it.
+
+    The road is the driveable surface with the agents on it (a car hides the road below). Its main axis
+    is the road cells' principal direction (the ego drives along the main road, but may be mid-turn); a
+    side of the main road's band with an unbroken ``ARM_LENGTH`` of road is a cross road's arm there:
+    none is a straight road, one a T-junction, two a four-way intersection.
+    """
+    road = ((labels == CLASSES.index("driveable_surface")) | (labels < len(MOVABLE_CLASSES))).any(axis=2)
+    cells = np.argwhere(road)
+    if len(cells) < 3:
+        return "straight"
+    xy = (cells + 0.5) * VOXEL_SIZE + np.asarray(RANGE_MIN[:2])
+    _, axes = np.linalg.eigh(np.cov((xy - xy.mean(axis=0)).T))
+    across = xy @ axes[:, 0]  # offset from the main road's axis (the eigenvector of the smaller spread)
+    edges = np.arange(np.floor(across.min()), np.ceil(across.max()) + 2.0)
+    area = np.histogram(across, bins=edges)[0] * VOXEL_SIZE**2  # m² of road per metre of offset
+    band = np.flatnonzero(area >= 0.5 * area.max())  # the main road: where the road is densest
+    arms = 0
+    for side in (area[band.max() + 1:], area[: band.min()]):
+        runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], side >= ARM_MIN_AREA, [0]]))))[::2]
+        arms += int(runs.max(initial=0) >= ARM_LENGTH)  # the longest stretch of road on that side
+    return ("straight", "t_junction", "intersection")[arms]
+
+
 _NAMES = {_words(name): name for name in MOVABLE_CLASSES}
 _PLURAL_NAMES = {_plural(name, 2): name for name in MOVABLE_CLASSES}
 _EGO = re.compile(r"The ego car is (?:driving at (\d+\.\d) m/s|standing still) (.+?)\. It should (go straight|turn left|turn right|stop)\.")

@@ -32,7 +32,7 @@ import torch
 from drivepi.clients.wire import Scene
 from drivepi.model.drivepi import DrivePI, PrefixState
 from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler, sample_rows
-from drivepi.model.grounding import AnswerWriter, RowFacts
+from drivepi.model.grounding import AnswerWriter, RowFacts, SceneAccount
 from drivepi.model.preprocess import preprocess
 from drivepi.model.prompts import CAPTION_QUESTION
 
@@ -363,10 +363,10 @@ class Engine:
             for item in items:
                 item.fail(BatchFailed(f"occupancy heads failed: {exc}"))
             return
-        for item, (labels, flow, surroundings) in zip(items, results):
+        for item, (labels, flow, account) in zip(items, results):
             entry = self.cache.get(item.scene_id, count=False)
             if entry is not None:
-                entry.occupancy, entry.flow, entry.surroundings = labels, flow, surroundings
+                entry.occupancy, entry.flow, entry.account = labels, flow, account
             item.resolve((labels, flow))
         self.observer.on_batch("occupancy", len(items), time.monotonic() - started)
         self.cache.refresh()
@@ -409,23 +409,23 @@ class Engine:
         model = self.model
         sequence.sampler = TokenSampler(sequence.params)
         sequence.text = SequenceText(model.tokenizer, sequence.params, model.layout.stop_ids)
-        sequence.writer = AnswerWriter(model.tokenizer, facts, describe=lambda: self._surroundings(sequence))
+        sequence.writer = AnswerWriter(model.tokenizer, facts, describe=lambda: self._account(sequence))
 
-    def _surroundings(self, sequence: Sequence) -> str:
-        """A caption's "Nearby: …" for the decode lane: what the background lane's occupancy run left with the
+    def _account(self, sequence: Sequence) -> SceneAccount:
+        """A caption's account of the scene for the decode lane: what the background lane's occupancy run left with the
         scene (a caption asks for it when submitted, so it is usually there), waiting for that run if it is
         under way, else the dense heads here (the whole map: ~0.3 s on the tiny preset's CPU)."""
         entry = self.cache.get(sequence.scene_id, count=False)
-        if entry is None or entry.surroundings is None:
+        if entry is None or entry.account is None:
             with self._lock:
                 running = self._inflight.get(("occupancy", sequence.scene_id))
             if running is not None and self.config.background_lane:
                 with contextlib.suppress(Exception):  # a failed run: compute it here instead
                     running.future.result(timeout=self.config.stall_timeout_s or None)
                 entry = self.cache.get(sequence.scene_id, count=False)
-        if entry is not None and entry.surroundings is not None:
-            return entry.surroundings
-        return self.model.describe_surroundings(sequence.prefix)
+        if entry is not None and entry.account is not None:
+            return entry.account
+        return self.model.describe_scene(sequence.prefix)
 
     def _decode_step(self) -> None:
         sequences = list(self.runner.rows)

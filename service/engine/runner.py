@@ -13,7 +13,7 @@ import torch
 
 from drivepi.model.drivepi import DrivePI, PrefixState
 from drivepi.model.generation import plan_seed
-from drivepi.model.grounding import RowFacts, describe_surroundings
+from drivepi.model.grounding import RowFacts, SceneAccount, describe_scene
 from drivepi.model.preprocess import SceneBatch
 
 from .kv import RunningKV
@@ -36,12 +36,12 @@ class ModelRunner:
         return [state.select(i) for i in range(len(items))]
 
     @torch.inference_mode()
-    def occupancy(self, items: list[OccupancyItem]) -> list[tuple[np.ndarray, np.ndarray, str]]:
-        """Occupancy, flow and a caption's account of the surroundings for several scenes in one batch."""
+    def occupancy(self, items: list[OccupancyItem]) -> list[tuple[np.ndarray, np.ndarray, SceneAccount]]:
+        """Occupancy, flow and a caption's account of the scene for several scenes in one batch."""
         prefix = PrefixState.concat([item.prefix for item in items])
         labels, flow = self.model.dense_heads(prefix)
         labels_np, flow_np = labels.cpu().numpy(), flow.cpu().numpy()
-        return [(labels_np[i], flow_np[i].astype(np.float16), describe_surroundings(labels_np[i], flow_np[i]))
+        return [(labels_np[i], flow_np[i].astype(np.float16), describe_scene(labels_np[i], flow_np[i]))
                 for i in range(len(items))]
 
     @torch.inference_mode()

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivepi.model.drivepi import PrefixState
+from drivepi.model.grounding import SceneAccount
 from drivepi.model.preprocess import SceneBatch
 
 
@@ -28,7 +29,7 @@ class SceneEntry:
     prefix: PrefixState | None = None
     occupancy: np.ndarray | None = None  # uint8 [X, Y, Z]
     flow: np.ndarray | None = None  # float16 [X, Y, Z, 2]: what the wire sends, half the memory
-    surroundings: str | None = None  # a caption's "Nearby: …" as the dense heads say it, with the occupancy
+    account: SceneAccount | None = None  # a caption's road layout and "Nearby: …" as the dense heads say them
     # The uploaded (name, JPEG/PNG bytes) per camera, for viewers; counted in the cache bound like the rest.
     images: tuple[tuple[str, bytes], ...] = ()
     scene_bytes: int = field(init=False)

@@ -15,6 +15,7 @@ from drivepi.model.grounding import (
     TRAJECTORY_CUE,
     AnswerWriter,
     RowFacts,
+    SceneAccount,
     head_answer_text,
     plan_action,
     written_spans,
@@ -163,19 +164,20 @@ def test_a_caption_is_cut_at_the_ego_speed_and_the_surroundings():
 def test_the_writer_states_the_ego_speed_and_the_heads_surroundings(model):
     described = []
 
-    def describe() -> str:
+    def describe() -> SceneAccount:
         described.append(True)
-        return "Nearby: a pedestrian 3.5 m ahead, walking at 1.2 m/s. In the grid: 1 pedestrian."
+        return SceneAccount("t_junction", "Nearby: a pedestrian 3.5 m ahead, walking at 1.2 m/s. In the grid: 1 pedestrian.")
 
     text = SequenceText(model.tokenizer, SamplingParams(max_new_tokens=300), model.layout.stop_ids)
     writer = AnswerWriter(model.tokenizer, RowFacts([(1.0, 0.0)] * 6, None, None, ego_speed=7.04), describe)
     feed(model, writer, text, "The ego car is driving at")
-    assert not described  # the dense heads run only once the caption reaches its surroundings
+    assert not described  # the dense heads run only once the caption reaches its road layout
     drain(writer, text)
-    feed(model, writer, text, " on a straight road. It should go straight.")
+    assert described == [True] and writer.choice == ("", (" at a T-junction.",))  # the layout is the heads'
+    feed(model, writer, text, " at a T-junction. It should go straight.")
     drain(writer, text)  # the action said, the surroundings follow at once, "Nearby:" and all
     parsed = parse_caption(text.text)
-    assert described == [True] and parsed is not None
+    assert described == [True] and parsed is not None and parsed.layout == "t_junction"
     assert text.text.endswith("It should go straight. Nearby: a pedestrian 3.5 m ahead, walking at 1.2 m/s. "
                               "In the grid: 1 pedestrian.")
     assert parsed.ego_speed == 7.0 and parsed.objects[0].name == "pedestrian" and parsed.counts == {"pedestrian": 1}

@@ -115,7 +115,7 @@ def test_the_prefix_cache_holds_what_encode_gives(prefix_cache, small_checkpoint
     (caption,) = [r["answer"] for r in qa if r["task"] == "caption"]
     (truth,) = [r["answer"] for r in sample.qa if r["task"] == "caption"]
     assert caption.split("Nearby:")[0] == truth.split("Nearby:")[0]
-    assert caption.endswith(model.describe_surroundings(model.encode(sample.batch)))
+    assert caption.endswith(model.describe_scene(model.encode(sample.batch)).surroundings)
     fresh = model.encode(sample.batch)
     for a, b in zip([*state.keys, *state.values, state.vision_hidden, state.bev], [*fresh.keys, *fresh.values,
                                                                                   fresh.vision_hidden, fresh.bev]):

@@ -18,6 +18,7 @@ from drivepi.model.world import WorldConfig, generate_scene, load_ground_truth, 
 from drivepi.model.world.dataengine import (
     QAConfig,
     describe,
+    describe_layout,
     describe_occupancy,
     format_caption,
     format_contents,
@@ -110,6 +111,30 @@ def test_caption_names_nearby_agents_with_their_state(truths):
     assert sum(caption.counts.values()) == len(truth.boxes)
     assert ("moving at" in text or "walking at" in text) and ("parked" in text or "standing" in text)
     assert parse_caption("not a caption") is None
+
+
+def road_grid(kind: str, ego_x: float, yaw: float = 0.0) -> np.ndarray:
+    """An occupancy grid holding only the ground of a road layout of ``kind``, seen from an ego at map
+    (``ego_x``, -1.7) heading ``yaw``: the road where the layout puts it, terrain elsewhere."""
+    from drivepi.model.world.layout import build_roads
+
+    roads = build_roads(np.random.default_rng(3), kind)
+    centres = [(np.arange(n) + 0.5) * wire.VOXEL_SIZE + low for n, low in zip(wire.GRID_SHAPE[:2], wire.RANGE_MIN[:2])]
+    x, y = np.meshgrid(*centres, indexing="ij")
+    ground, _ = roads.classify(ego_x + np.cos(yaw) * x - np.sin(yaw) * y, -1.7 + np.sin(yaw) * x + np.cos(yaw) * y)
+    labels = np.full(wire.GRID_SHAPE, FREE_LABEL, dtype=np.uint8)
+    labels[:, :, 0] = ground
+    return labels
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.6])  # along the main road, and part-way through a turn
+def test_a_grid_shows_its_road_layout(yaw):
+    """A caption's layout read off the occupancy: the cross road's arms beside the main road, not its kerbs."""
+    for kind in ("straight", "t_junction", "intersection"):
+        assert describe_layout(road_grid(kind, ego_x=-10.0, yaw=yaw)) == kind
+    # A junction 60 m ahead lies beyond the grid: the grid shows a straight road.
+    assert describe_layout(road_grid("intersection", ego_x=-60.0)) == "straight"
+    assert describe_layout(np.full(wire.GRID_SHAPE, FREE_LABEL, dtype=np.uint8)) == "straight"
 
 
 def test_the_occupancy_tells_the_same_story_as_the_boxes(truths):

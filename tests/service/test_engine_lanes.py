@@ -81,21 +81,21 @@ def test_concurrent_requests_for_an_uncached_scene_prefill_once(make_engine, eng
 
 def test_a_caption_reads_its_surroundings_from_the_background_lane(make_engine, engine_scenes, reference_answer,
                                                                     monkeypatch):
-    """A caption's "Nearby: …" needs the whole occupancy map: the engine runs it on the background lane when the
+    """A caption's road layout and "Nearby: …" need the whole occupancy map: the engine runs it on the background lane when the
     caption is asked, so the decode lane (and every stream on it) never computes it; the text is the reference's."""
     engine = make_engine()
     add_scenes(engine, engine_scenes)
     threads: list[str] = []
-    describe = engine.model.describe_surroundings
+    describe = engine.model.describe_scene
 
     def recorded(prefix):
         threads.append(threading.current_thread().name)
         return describe(prefix)
 
-    monkeypatch.setattr(engine.model, "describe_surroundings", recorded)
+    monkeypatch.setattr(engine.model, "describe_scene", recorded)
     params = SamplingParams(max_new_tokens=160)
     answer = run(engine.answer("scene-1", "Describe the driving scene.", params))
     assert "Nearby:" in answer.text
     assert threads == []  # neither lane called the single-scene path: the occupancy batch wrote it
     assert answer.token_ids == reference_answer("scene-1", "Describe the driving scene.", params).token_ids
-    assert engine.entry("scene-1").surroundings is not None
+    assert engine.entry("scene-1").account is not None
