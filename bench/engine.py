@@ -60,13 +60,16 @@ def jobs(scene_ids: list[str], count: int) -> list[tuple[str, str]]:
     return [(scene_ids[i % len(scene_ids)], QUESTIONS[(i // len(scene_ids) + i) % len(QUESTIONS)]) for i in range(count)]
 
 
-async def ready_engine(model: DrivePI, config: EngineConfig, scenes: dict[str, Scene]) -> Engine:
-    """A started engine holding ``scenes`` with their prefixes computed, after one warm-up answer."""
+async def ready_engine(model: DrivePI, config: EngineConfig, scenes: dict[str, Scene], heads: bool = False) -> Engine:
+    """A started engine holding ``scenes`` with their prefixes computed (and, with ``heads``, their occupancy,
+    which a caption's surroundings read), after one warm-up answer."""
     engine = Engine(model, config)
     engine.start()
     for scene_id, scene in scenes.items():
         engine.add_scene(scene_id, scene)
     await asyncio.gather(*(engine.prefix(scene_id) for scene_id in scenes))
+    if heads:
+        await asyncio.gather(*(engine.occupancy(scene_id) for scene_id in scenes))
     await engine.answer(next(iter(scenes)), QUESTIONS[0], SamplingParams(max_new_tokens=4))
     return engine
 

@@ -4,7 +4,9 @@
 
 One run, the modes interleaved by round (the machine is noisy; ratios within a run are what count):
 
-- **tokens/s at 32 concurrent** answers (``ignore_eos``, 32 tokens each, on cached scenes): the engine
+- **tokens/s at 32 concurrent** answers (``ignore_eos``, 32 tokens each, on cached scenes — prefix and
+  occupancy computed, as after a scene's first caption or occupancy request; a new scene's heads run is
+  ``bench/cadence.py``'s subject): the engine
   in this process with ``max_running=32`` and ``max_running=1``, and a spawned server (``python -m
   drivepi.service``) with the same two settings, 32 streamed SSE answers at once from an httpx client;
 - **TTFT through HTTP** of a question on a cached scene: idle, and sent right after a new scene's upload
@@ -93,10 +95,12 @@ async def ttft_after_upload(url: str, sid: str, bodies: list[bytes], trials: int
 
 
 async def prepare_server(url: str, bodies: list[bytes]) -> list[str]:
-    """Upload the cached scenes and answer once on each (their prefixes computed, the server warm)."""
+    """Upload the cached scenes, fetch their occupancy and answer once on each (their prefixes and heads
+    computed, the server warm)."""
     async with httpx.AsyncClient(base_url=url, timeout=300) as client:
         sids = [await upload(client, body) for body in bodies]
         for sid in sids:
+            (await client.get(f"/v1/scenes/{sid}/occupancy")).raise_for_status()
             await streamed_answer(client, sid, QUESTIONS[0], 2)
         return sids
 
@@ -119,7 +123,7 @@ def main() -> None:
     scenes = {f"scene-{i}": scene for i, scene in enumerate(world)}
     params = SamplingParams(max_new_tokens=args.max_new_tokens, ignore_eos=True)
     work = jobs(list(scenes), args.requests)
-    engines = {slots: asyncio.run(ready_engine(model, EngineConfig(max_running=slots), scenes))
+    engines = {slots: asyncio.run(ready_engine(model, EngineConfig(max_running=slots), scenes, heads=True))
                for slots in (args.requests, 1)}
     servers = {slots: ServerProcess("--no-warmup", "--max-running", str(slots), threads=args.threads).wait_ready()
                for slots in (args.requests, 1)}

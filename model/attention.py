@@ -1,12 +1,14 @@
-"""Attention for decode steps whose rows share a scene's prefix (cascade attention), as a transformers
-attention function.
+"""Attention for rows that share a scene's prefix (cascade attention) — decode steps and joiners'
+question forwards — as a transformers attention function.
 
 Every answer on a scene starts with the same 503-token prefix. Batched as separate rows, a decode step
 reads that prefix's KV once per row, and on a CPU the step is bound by those reads (attention was 55 %
 of an 11 ms 32-row step). Here a step gets the prefixes once (:class:`SharedPrefix`: each scene's KV and
 the rows that read it) and the rows' own tokens as the usual key/value: attention is computed over the
 two parts apart — the prefix with every row of its scene as one matrix product — and merged by their
-log-sum-exp, which gives the softmax over the whole row exactly (to float rounding). transformers calls
+log-sum-exp, which gives the softmax over the whole row exactly (to float rounding). A joiners' question
+forward is the same with several queries per row: each reads the whole prefix and, causally, its own
+tokens (so no joiner copies its scene's prefix KV to extend it). transformers calls
 the function for every attention layer; without a ``shared_prefix`` it is transformers' SDPA path.
 
 FlashInfer's cascade attention and SGLang's shared-prefix decoding do this on GPUs with fused kernels;
@@ -45,27 +47,28 @@ def _partial(scores: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, 
 def shared_prefix_attention(module: torch.nn.Module, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
                             attention_mask: torch.Tensor | None, dropout: float = 0.0, scaling: float | None = None,
                             shared_prefix: SharedPrefix | None = None, **kwargs) -> tuple[torch.Tensor, None]:
-    """``query`` [B, H, 1, D]; ``key``/``value`` [B, kv_heads, W, D] the rows' own tokens after the prefix, with
-    ``attention_mask`` [B, 1, 1, W] (True: attend). Output [B, 1, H, D], as transformers' functions give."""
+    """``query`` [B, H, L, D]; ``key``/``value`` [B, kv_heads, W, D] the rows' own tokens after the prefix, with
+    ``attention_mask`` [B, 1, L, W] (True: attend; every query attends all of its prefix). Output [B, L, H, D],
+    as transformers' functions give."""
     if shared_prefix is None:
         return sdpa_attention_forward(module, query, key, value, attention_mask, dropout=dropout, scaling=scaling,
                                       **kwargs)
     batch, heads, length, dim = query.shape
-    if length != 1:
-        raise ValueError(f"shared-prefix attention is for decode steps (one query per row), got {length}")
     groups = key.shape[1]
     scale = dim ** -0.5 if scaling is None else scaling
     # Head h reads KV head h // (heads / groups), as transformers' repeat_kv lays them out.
     q = query.float().reshape(batch, groups, heads // groups * length, dim) * scale
-    own = torch.matmul(q, key.float().transpose(-1, -2))  # (B, kv, G, W)
-    own = own.masked_fill(~attention_mask, float("-inf"))
+    own = torch.matmul(q, key.float().transpose(-1, -2))  # (B, kv, G·L, W)
+    # Query (h, l) of a row sits at h·L + l of its KV head's G·L queries: its mask row is l's.
+    mask = attention_mask[:, :, None].expand(-1, -1, heads // groups, -1, -1).reshape(batch, 1, -1, key.shape[2])
+    own = own.masked_fill(~mask, float("-inf"))
     top_own, sum_own, out_own = _partial(own, value.float())
     top_pre, sum_pre, out_pre = torch.empty_like(top_own), torch.empty_like(sum_own), torch.empty_like(out_own)
     layer = module.layer_idx
     for keys, values, rows in zip(shared_prefix.keys, shared_prefix.values, shared_prefix.rows):
         n = len(rows)
         q_scene = q[rows].transpose(0, 1).reshape(groups, n * q.shape[2], dim)  # every row of the scene at once
-        scores = torch.matmul(q_scene, keys[layer][0].float().transpose(-1, -2))  # (kv, n·G, P)
+        scores = torch.matmul(q_scene, keys[layer][0].float().transpose(-1, -2))  # (kv, n·G·L, P)
         top, total, out = _partial(scores, values[layer][0].float())
         top_pre[rows] = top.view(groups, n, -1, 1).transpose(0, 1)
         sum_pre[rows] = total.view(groups, n, -1, 1).transpose(0, 1)

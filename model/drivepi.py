@@ -152,6 +152,17 @@ def row_scenes(rows: torch.Tensor, num_rows: int, num_scenes: int) -> torch.Tens
     return rows // (num_rows // num_scenes)
 
 
+def share_prefixes(prefixes: Sequence[PrefixState]) -> SharedPrefix:
+    """The prefixes of rows whose scene prefixes are ``prefixes`` (one per row, single-scene states), each once
+    with the rows that read it: what shared-prefix attention takes (attention.py)."""
+    scenes: dict[int, tuple[PrefixState, list[int]]] = {}
+    for row, prefix in enumerate(prefixes):
+        scenes.setdefault(id(prefix), (prefix, []))[1].append(row)
+    device = prefixes[0].keys[0].device
+    return SharedPrefix([p.keys for p, _ in scenes.values()], [p.values for p, _ in scenes.values()],
+                        [torch.tensor(rows, device=device) for _, rows in scenes.values()])
+
+
 @dataclass
 class HeadOutputs:
     occupancy: torch.Tensor  # [B, X, Y, Z] uint8 labels
@@ -521,37 +532,41 @@ class DrivePI(PreTrainedModel):
     def start_answers(self, prefixes: Sequence[PrefixState], questions: Sequence[Sequence[int]],
                       plan_seeds: Sequence[int | None]) -> tuple[DynamicCache, torch.Tensor, torch.Tensor, HeadFacts]:
         """Several questions' forwards in one batch, each over its own single-scene prefix (all prefixes have the
-        same length): the rows' KV cache, which of its columns are real tokens [R, T] (each question is
-        right-padded to the longest), first-token logits [R, V] and the rows' head facts.
+        same length P): the rows' KV cache of their questions alone [R, kv_heads, T, head_dim] (each question
+        right-padded to the longest, T), which of those columns are real tokens [R, T], first-token logits
+        [R, V] and the rows' head facts.
 
-        The cache holds copies of the prefixes, the questions after them. Row r equals :meth:`start_answer` of
-        ``prefixes[r]``, ``questions[r]`` and ``plan_seeds[r]``. The heads run once per distinct (scene, seed):
-        most questions on one scene share its readout maps and its plan.
+        The prefixes are read in place (shared-prefix attention, each scene's once for all its rows), not
+        copied into the cache; the questions sit at positions P … P + T − 1. Row r equals
+        :meth:`start_answer` of ``prefixes[r]``, ``questions[r]`` and ``plan_seeds[r]``. The heads run once per
+        distinct (scene, seed): most questions on one scene share its readout maps and its plan.
         """
         count, device = len(questions), self.device
         longest = max(len(q) for q in questions)
         pad = self.tokenizer.pad_token_id
         ids = torch.tensor([list(q) + [pad] * (longest - len(q)) for q in questions], device=device)
         lengths = torch.tensor([len(q) for q in questions], device=device)
-        layers = range(len(prefixes[0].keys))
-        cache = DynamicCache(ddp_cache_data=[(torch.cat([p.keys[i] for p in prefixes]),
-                                              torch.cat([p.values[i] for p in prefixes])) for i in layers])
+        columns = torch.arange(longest, device=device)
+        real = columns[None] < lengths[:, None]  # (R, T)
+        causal = columns[None, :] <= columns[:, None]  # (T, T): query, key
+        mask = causal[None, None] & real[:, None, None, :]  # (R, 1, T, T); a pad query still sees its real tokens
+        positions = (prefixes[0].length + columns).expand(count, -1)
+        cache = DynamicCache(config=self.config.text_config)
         # A seedless row draws its own plan noise, so it shares its heads' run with no one.
         keys = [(id(p), seed if seed is not None else ("row", row)) for row, (p, seed) in enumerate(zip(prefixes, plan_seeds))]
         entries = list(dict.fromkeys(keys))
         row_scene = torch.tensor([entries.index(key) for key in keys], device=device)
         firsts = [keys.index(key) for key in entries]
         inputs = [self.head_inputs(prefixes[row]) for row in firsts]
-        batch_inputs = HeadInputs(*(None if getattr(inputs[0], name) is None else torch.cat([getattr(i, name) for i in inputs])
-                                    for name in ("features", "ego", "ego_mask", "command", "dense", "motion", "returns")))
+        batch_inputs = inputs[0] if len(inputs) == 1 else HeadInputs(*(
+            None if getattr(inputs[0], name) is None else torch.cat([getattr(i, name) for i in inputs])
+            for name in ("features", "ego", "ego_mask", "command", "dense", "motion", "returns")))
         noise = torch.cat([plan_noise(plan_seeds[row], 1) if plan_seeds[row] is not None
                            else torch.randn(1, 1, NUM_WAYPOINTS, 2) for row in firsts])
-        # Right padding needs no attention mask here: a pad comes after every real token of its row.
-        hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise, row_scene=row_scene)
+        hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise, attention_mask=mask,
+                                          position_ids=positions, row_scene=row_scene,
+                                          shared_prefix=share_prefixes(prefixes))
         logits = self.next_token_logits(hidden[torch.arange(count, device=device), lengths - 1])
-        prefix_length = prefixes[0].length
-        columns = torch.arange(prefix_length + longest, device=device)[None]
-        real = columns < prefix_length + lengths[:, None]  # (R, T)
         return cache, real, logits, facts
 
     def forward(self, scenes: SceneBatch | PrefixState, text_ids: torch.Tensor | Sequence[torch.Tensor] | None = None,

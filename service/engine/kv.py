@@ -20,7 +20,7 @@ from transformers import DynamicCache
 from transformers.cache_utils import Cache, CacheLayerMixin
 
 from drivepi.model.attention import SharedPrefix
-from drivepi.model.drivepi import PrefixState
+from drivepi.model.drivepi import PrefixState, share_prefixes
 
 
 class RunningKV:
@@ -74,21 +74,21 @@ class RunningKV:
         self.positions = torch.cat([self.positions, self.positions.new_zeros(new_rows - have_rows)]).to(device)
 
     def add(self, cache: DynamicCache, real: torch.Tensor, prefix_length: int) -> None:
-        """Append rows from a joiners' cache [n, kv_heads, P + T, head_dim] per layer over their prefixes (all
-        ``prefix_length`` P long), with which columns are real [n, P + T]: the rows keep the T columns after P."""
-        own = real[:, prefix_length:]
+        """Append rows from a joiners' cache of their questions [n, kv_heads, T, head_dim] per layer (after their
+        prefixes, all ``prefix_length`` long), with which columns are real [n, T]."""
+        own = real
         count, width = own.shape
-        keys = [layer.keys[:, :, prefix_length:] for layer in cache.layers]
+        keys = [layer.keys for layer in cache.layers]
         self._reserve(self.size + count, width + 1, like=keys)
         rows = slice(self.size, self.size + count)
         for store, new in zip(self.keys, keys):
             store[rows, :, :width] = new
-        for store, new in zip(self.values, (layer.values[:, :, prefix_length:] for layer in cache.layers)):
+        for store, new in zip(self.values, (layer.values for layer in cache.layers)):
             store[rows, :, :width] = new
         self.valid[rows] = False
         self.valid[rows, :width] = own
         self.lengths[rows] = width
-        self.positions[rows] = real.sum(dim=1)
+        self.positions[rows] = prefix_length + real.sum(dim=1)
         self.size += count
 
     def keep(self, rows: list[int]) -> list[int]:
@@ -125,13 +125,8 @@ class RunningKV:
         rows = torch.arange(size, device=columns.device)
         self.valid[rows, columns] = True
         layers = [_InPlaceLayer(k, v, rows, columns, width) for k, v in zip(self.keys, self.values)]
-        scenes: dict[int, tuple[PrefixState, list[int]]] = {}
-        for row, prefix in enumerate(prefixes):
-            scenes.setdefault(id(prefix), (prefix, []))[1].append(row)
-        shared = SharedPrefix([p.keys for p, _ in scenes.values()], [p.values for p, _ in scenes.values()],
-                              [torch.tensor(r, device=columns.device) for _, r in scenes.values()])
         return (Cache(layers=layers), self.valid[:size, None, None, :width], self.positions[:size, None].clone(),
-                shared)
+                share_prefixes(prefixes))
 
     def advance(self) -> None:
         self.lengths[: self.size] += 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch import nn
 from transformers.integrations.sdpa_attention import repeat_kv
@@ -9,7 +10,8 @@ from transformers.integrations.sdpa_attention import repeat_kv
 from drivepi.model.attention import SharedPrefix, shared_prefix_attention
 
 
-def test_shared_prefix_attention_equals_full_attention_over_prefix_and_own_tokens():
+@pytest.mark.parametrize("length", [1, 4])  # a decode step; a joiners' question forward
+def test_shared_prefix_attention_equals_full_attention_over_prefix_and_own_tokens(length):
     generator = torch.Generator().manual_seed(0)
     heads, groups, dim, prefix_length, own_length = 6, 2, 8, 11, 5
 
@@ -18,22 +20,24 @@ def test_shared_prefix_attention_equals_full_attention_over_prefix_and_own_token
 
     scenes = [(randn(1, groups, prefix_length, dim), randn(1, groups, prefix_length, dim)) for _ in range(2)]
     rows_of = [[0, 2, 3], [1]]
-    query = randn(4, heads, 1, dim)
+    query = randn(4, heads, length, dim)
     own_keys, own_values = randn(4, groups, own_length, dim), randn(4, groups, own_length, dim)
-    mask = torch.ones(4, 1, 1, own_length, dtype=torch.bool)
+    # Query l sits at own column own_length − length + l and sees the columns up to it (causal).
+    queries_at = torch.arange(own_length - length, own_length)[:, None]
+    mask = (torch.arange(own_length)[None] <= queries_at).expand(4, 1, length, own_length).clone()
     mask[2, ..., 1:3] = False  # a joiner's pads
     module = nn.Module()
     module.layer_idx = 0
     shared = SharedPrefix([[k] for k, _ in scenes], [[v] for _, v in scenes], [torch.tensor(r) for r in rows_of])
     out, _ = shared_prefix_attention(module, query, own_keys, own_values, mask, scaling=dim ** -0.5,
                                      shared_prefix=shared)
-    assert out.shape == (4, 1, heads, dim)
+    assert out.shape == (4, length, heads, dim)
     for scene, rows in enumerate(rows_of):
         for row in rows:
             keys = torch.cat([scenes[scene][0][0], own_keys[row]], dim=1)[None]
             values = torch.cat([scenes[scene][1][0], own_values[row]], dim=1)[None]
-            full_mask = torch.cat([torch.ones(1, 1, 1, prefix_length, dtype=torch.bool), mask[row : row + 1]], dim=-1)
+            full_mask = torch.cat([torch.ones(1, 1, length, prefix_length, dtype=torch.bool), mask[row : row + 1]], dim=-1)
             expected = nn.functional.scaled_dot_product_attention(
                 query[row : row + 1], repeat_kv(keys, heads // groups), repeat_kv(values, heads // groups),
                 attn_mask=full_mask, scale=dim ** -0.5)
-            torch.testing.assert_close(out[row, 0], expected[0, :, 0], atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(out[row], expected[0].transpose(0, 1), atol=1e-5, rtol=1e-5)

@@ -336,8 +336,9 @@ def test_start_answers_batches_questions_over_their_own_prefixes_as_start_answer
         prompts.TRAJECTORY_QUESTION)]
     rows = [(prefixes[0], questions[0], 0), (prefixes[1], questions[1], 0), (prefixes[0], questions[2], 7)]
     cache, real, logits, facts = model.start_answers(*map(list, zip(*rows)))
-    assert real.sum(dim=1).tolist() == [prefixes[0].length + len(q) for _, q, _ in rows]
-    assert cache.layers[0].keys.shape[2] == prefixes[0].length + max(map(len, questions))
+    assert real.sum(dim=1).tolist() == [len(q) for _, q, _ in rows]
+    # The cache holds the questions alone: the prefixes are read where they are, never copied.
+    assert cache.layers[0].keys.shape[2] == max(map(len, questions))
     for row, (prefix, question, seed) in enumerate(rows):
         alone, alone_facts = model.start_answer(prefix, question, prefix.cache(), seed)
         finite = torch.isfinite(alone)

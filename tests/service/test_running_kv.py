@@ -19,15 +19,13 @@ def scene_prefix(fill: float) -> PrefixState:
 
 
 def joiners(prefixes: list[PrefixState], lengths: list[int], fill: float) -> tuple[DynamicCache, torch.Tensor]:
-    """A joiners' cache over ``prefixes``: right-padded questions, row r's tokens fill + r, its pads -1."""
+    """A joiners' cache of their questions alone (``DrivePI.start_answers`` reads the prefixes in place):
+    right-padded, row r's tokens fill + r, its pads -1."""
     width = max(lengths)
-    rows = []
-    for row, (prefix, length) in enumerate(zip(prefixes, lengths)):
-        own = torch.full((1, HEADS, width, DIM), -1.0)
-        own[:, :, :length] = fill + row
-        rows.append(torch.cat([prefix.keys[0], own], dim=2))
-    keys = torch.cat(rows)
-    real = torch.arange(PREFIX + width)[None] < PREFIX + torch.tensor(lengths)[:, None]
+    keys = torch.full((len(prefixes), HEADS, width, DIM), -1.0)
+    for row, length in enumerate(lengths):
+        keys[row, :, :length] = fill + row
+    real = torch.arange(width)[None] < torch.tensor(lengths)[:, None]
     return DynamicCache(ddp_cache_data=[(keys.clone(), keys.clone() * 10) for _ in range(LAYERS)]), real
 
 
