@@ -104,9 +104,9 @@ class PrefixState:
     def nbytes(self) -> int:
         tensors = [*self.keys, *self.values, self.vision_hidden, self.ego, self.ego_mask, self.command, self.bev,
                    self.motion, self.returns]
-        if self.heads is not None:
-            tensors += [self.heads.features, self.heads.dense, self.heads.motion, self.heads.returns]
-        return sum(t.numel() * t.element_size() for t in tensors if t is not None)
+        heads = self.heads  # read once: the scene cache may shed it from another thread
+        return sum(t.numel() * t.element_size() for t in tensors if t is not None) + (
+            0 if heads is None else head_maps_nbytes(heads))
 
     def select(self, index: int) -> PrefixState:
         """Scene ``index`` alone, in its own storage (so the batch's tensors can be freed)."""
@@ -150,6 +150,13 @@ def row_scenes(rows: torch.Tensor, num_rows: int, num_scenes: int) -> torch.Tens
     if num_rows % num_scenes:
         raise ValueError(f"{num_rows} question rows cannot be split evenly over {num_scenes} scenes")
     return rows // (num_rows // num_scenes)
+
+
+def head_maps_nbytes(heads: HeadInputs) -> int:
+    """Bytes of the maps a prefix keeps once its heads have read it (``PrefixState.heads``): F_out, the dense
+    neck's map and the LiDAR branches' maps (the ego status and command are the prefix's own)."""
+    return sum(t.numel() * t.element_size() for t in (heads.features, heads.dense, heads.motion, heads.returns)
+               if t is not None)
 
 
 def share_prefixes(prefixes: Sequence[PrefixState]) -> SharedPrefix:

@@ -380,9 +380,11 @@ class Engine:
                 log.exception("planning failed")
                 item.fail(BatchFailed(f"trajectory head failed: {exc}"))
         self.observer.on_batch("trajectory", len(items), time.monotonic() - started)
+        self.cache.refresh()  # the plans left their scenes' head maps on the prefixes
 
     def _join(self, joiners: list[Sequence]) -> None:
         self._join_batch(joiners, self._started("decode", joiners))
+        self.cache.refresh()  # the questions left their scenes' head maps on the prefixes
 
     def _join_batch(self, joiners: list[Sequence], started: float) -> None:
         """The joiners' questions in one batch; if it fails, each alone, so only a bad one fails."""

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivepi.model.drivepi import PrefixState
+from drivepi.model.drivepi import PrefixState, head_maps_nbytes
 from drivepi.model.grounding import SceneAccount
 from drivepi.model.preprocess import SceneBatch
 
@@ -43,12 +43,13 @@ class SceneEntry:
     def shed_head_maps(self) -> int:
         """Drop the head maps the prefix keeps after a question (``PrefixState.heads``; the next question
         recomputes them); returns the bytes freed."""
-        prefix = self.prefix
-        if prefix is None or prefix.heads is None:
+        heads = None if self.prefix is None else self.prefix.heads
+        if heads is None:
             return 0
-        before = prefix.nbytes
-        prefix.heads = None
-        return before - prefix.nbytes
+        # The maps' own bytes, not the prefix's before and after: the decode lane may cache maps again
+        # meanwhile (DrivePI.head_inputs), and a difference taken across that is wrong.
+        self.prefix.heads = None
+        return head_maps_nbytes(heads)
 
     @property
     def nbytes(self) -> int:
@@ -118,6 +119,9 @@ class SceneCache:
                 _, entry = self._entries.popitem(last=False)
                 self.nbytes -= entry.nbytes
                 evicted += 1
+            # Recounted: entries grow outside the lock (a question caches its scene's head maps), so the
+            # running sum above is only good enough to decide what to shed.
+            self.nbytes = sum(e.nbytes for e in self._entries.values())
             self.evictions += evicted
         for _ in range(evicted):
             self._on_event("eviction")

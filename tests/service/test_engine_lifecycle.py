@@ -258,3 +258,14 @@ def test_drain_refuses_new_work_and_finishes_what_is_in_flight(
     assert drained is True
     assert not engine.is_alive
     assert observer.rejections.count("draining") == 2  # the two refused submissions (add_scene refuses directly)
+
+
+def test_head_maps_a_question_leaves_on_its_prefix_are_counted_in_the_cache(make_engine, engine_scenes):
+    """A question (or a plan) leaves its scene's head maps on the prefix after the cache counted the entry
+    (DrivePI.head_inputs): the engine recounts after joins and plans, so its bound and its figure hold."""
+    engine = make_engine()
+    engine.add_scene("s", engine_scenes["scene-1"])
+    run(engine.answer("s", QUESTIONS[0], SamplingParams(max_new_tokens=2)))
+    entry = engine.entry("s")
+    assert entry.prefix.heads is not None  # the question's maps stay with the scene…
+    assert engine.stats().cache_bytes == entry.nbytes  # …and are counted
