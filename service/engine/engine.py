@@ -373,18 +373,23 @@ class Engine:
 
     def _run_trajectories(self, items: list[TrajectoryItem]) -> None:
         started = self._started("trajectory", items)
+        plans: list[np.ndarray | Exception] = []
         for item in items:
             try:
-                item.resolve(self.runner.plan(item))
+                plans.append(self.runner.plan(item))
             except Exception as exc:
                 log.exception("planning failed")
-                item.fail(BatchFailed(f"trajectory head failed: {exc}"))
+                plans.append(exc)
+        self.cache.refresh()  # the plans left their scenes' head maps on the prefixes: counted before answering
+        for item, plan in zip(items, plans):
+            if isinstance(plan, Exception):
+                item.fail(BatchFailed(f"trajectory head failed: {plan}"))
+            else:
+                item.resolve(plan)
         self.observer.on_batch("trajectory", len(items), time.monotonic() - started)
-        self.cache.refresh()  # the plans left their scenes' head maps on the prefixes
 
     def _join(self, joiners: list[Sequence]) -> None:
         self._join_batch(joiners, self._started("decode", joiners))
-        self.cache.refresh()  # the questions left their scenes' head maps on the prefixes
 
     def _join_batch(self, joiners: list[Sequence], started: float) -> None:
         """The joiners' questions in one batch; if it fails, each alone, so only a bad one fails."""
@@ -400,6 +405,7 @@ class Engine:
             with self._lock:
                 self.scheduler.finish(joiners)
             return
+        self.cache.refresh()  # the questions left their scenes' head maps on the prefixes
         for sequence, row_facts in zip(joiners, facts):
             self._prepare(sequence, row_facts)
         self.observer.on_batch("prefill_question", len(joiners), time.monotonic() - started)

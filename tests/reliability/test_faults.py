@@ -258,6 +258,10 @@ def test_a_hung_worker_turns_livez_to_503_until_its_step_ends(app_runtime, model
             hung_ready = (await client.get("/readyz")).status_code
             release.set()
             answered = await request
+            # The planning step after the prefill can itself outlast this short timeout (the heads' maps take
+            # ~0.5 s on a busy CPU), and the answer leaves before its step's bookkeeping ends: wait for the
+            # worker to be between steps, then ask.
+            assert await until(lambda: runtime.engine.stalled_for == 0)
             return early, hung, hung_ready, answered, (await client.get("/livez")).status_code
 
     early, hung, hung_ready, answered, recovered = run(main())
