@@ -287,8 +287,8 @@ def _pairs(steps: list[tuple[float, float]]) -> str:
 
 # Where an answer's head-written parts start (the cue) and end (inclusive; None: the answer's end), in the
 # data engine's formats: a trajectory's waypoints, a class answer's object class and velocity, a caption's
-# ego speed and its account of the surroundings. Whether a voxel holds an object at all (a class answer's
-# "free" or "{label:") is the occupancy head's call too (AnswerWriter.constrain).
+# ego speed and its account of the surroundings. Whether a voxel holds an object at all (a status answer's
+# "Yes"/"No", a class answer's "free" or "{label:") is the occupancy head's call too (AnswerWriter.constrain).
 TRAJECTORY_CUE = f"Future {NUM_WAYPOINTS}-frame trajectory:"
 LABEL_CUE = "{label:"
 SPEED_CUE = "The ego car is driving at"
@@ -337,6 +337,14 @@ def _class_openings(tokenizer: PreTrainedTokenizerBase) -> tuple[int, list[int]]
 
 
 @functools.lru_cache(maxsize=4)
+def _status_answers(tokenizer: PreTrainedTokenizerBase) -> tuple[list[int], list[int]]:
+    """A status answer's tokens when the voxel is occupied ("Yes.") and when it is free ("No.")."""
+    yes, no = (tokenizer(prompts.format_status(occupied), add_special_tokens=False).input_ids
+               for occupied in (True, False))
+    return yes, no
+
+
+@functools.lru_cache(maxsize=4)
 def _token_texts(tokenizer: PreTrainedTokenizerBase) -> tuple[str, ...]:
     """Every token's text on its own (for guided choices: which tokens keep an option open)."""
     return tuple(tokenizer.decode([index]) for index in range(len(tokenizer)))
@@ -364,7 +372,7 @@ class AnswerWriter:
         self.choice: tuple[str, tuple[str, ...]] | None = None  # (text so far in the choice, its options)
         self.chosen: set[int] = set()
         self.started = False  # whether the answer has its first token
-        self.opening: list[int] = []  # the rest of a class answer's "{label:" once its "{" is chosen
+        self.opening: list[int] = []  # the rest of an answer's opening once its first token is chosen
 
     def next(self, sampler: TokenSampler, logits: torch.Tensor) -> int:
         """The next token: a pending written one, else the sampler's pick from ``logits`` (within a choice's options)."""
@@ -378,15 +386,24 @@ class AnswerWriter:
     def constrain(self, logits: torch.Tensor) -> torch.Tensor:
         """``logits`` [V] kept to the tokens that leave a choice's options open (unchanged outside a choice).
 
-        A class answer's first token ("free" or the "{" of "{label:", when the text would start one) is the
-        occupancy head's call at the asked voxel: the class answer then says exactly what the occupancy route
-        returns there, as a status answer follows its own reading of the voxel.
+        An answer about a voxel opens as the occupancy head reads it, whenever the text would open it so: a
+        status answer is the head's "Yes." or "No." (its first token here, the rest written), a class
+        answer's first token its "free" or the "{" of "{label:". The answer then says exactly what the
+        occupancy route returns there.
         """
-        if not self.started and self.facts.label is not None and self.facts.named is not None:
+        if not self.started and self.facts.label is not None:
+            occupied = self.facts.label != FREE_LABEL
+            likeliest = int(logits.argmax())
+            yes, no = _status_answers(self.tokenizer)
             free, opening = _class_openings(self.tokenizer)
-            if int(logits.argmax()) in (free, opening[0]):
-                chosen = free if self.facts.label == FREE_LABEL else opening[0]
-                self.opening = [] if chosen == free else opening[1:]
+            chosen = None
+            if likeliest in (yes[0], no[0]):
+                answer = yes if occupied else no
+                chosen, self.opening = answer[0], answer[1:]
+            elif likeliest in (free, opening[0]) and self.facts.named is not None:
+                chosen = opening[0] if occupied else free
+                self.opening = opening[1:] if occupied else []
+            if chosen is not None:
                 masked = torch.full_like(logits, float("-inf"))
                 masked[chosen] = logits[chosen]
                 return masked

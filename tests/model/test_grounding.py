@@ -133,10 +133,24 @@ def test_a_class_answer_names_the_object_and_velocity_the_heads_find_there(model
     leaning_object[free], leaning_object[brace] = 1.0, 3.0
     facts = RowFacts([], label=FREE_LABEL, flow=(0.0, 0.0), named=7)
     assert greedy_answer(model, AnswerWriter(model.tokenizer, facts), leaning_object) == "free"
-    # An answer that does not start like a class answer ("Yes.") is left to the text.
-    yes = torch.full((len(model.tokenizer),), -5.0)
-    yes[model.tokenizer("Yes", add_special_tokens=False).input_ids[0]] = 3.0
-    assert greedy_answer(model, AnswerWriter(model.tokenizer, facts), yes).startswith("Yes")
+    # An answer about no voxel ("Go straight.") is left to the text.
+    go = torch.full((len(model.tokenizer),), -5.0)
+    go[model.tokenizer("Go", add_special_tokens=False).input_ids[0]] = 3.0
+    facts = RowFacts([(1.0, 0.0)] * 6, label=None, flow=None)
+    assert greedy_answer(model, AnswerWriter(model.tokenizer, facts), go).startswith("Go")
+
+
+@pytest.mark.parametrize("label", [3, FREE_LABEL])
+def test_a_status_answer_says_what_the_occupancy_head_reads_at_its_voxel(model, label):
+    """Whichever way the text leans, "Yes" or "No" is the head's call at the asked voxel."""
+    yes, no = (model.tokenizer(piece, add_special_tokens=False).input_ids[0] for piece in ("Yes", "No"))
+    facts = RowFacts([(1.0, 0.0)] * 6, label=label, flow=(0.0, 0.0), named=3)
+    for leaning in ((3.0, 1.0), (1.0, 3.0)):
+        logits = torch.full((len(model.tokenizer),), -5.0)
+        logits[yes], logits[no] = leaning
+        answer = greedy_answer(model, AnswerWriter(model.tokenizer, facts), logits)
+        assert prompts.parse_status(answer) == (label != FREE_LABEL)
+        assert answer == head_answer_text("status", facts)
 
 
 def test_the_heads_answers_and_the_plans_action():
