@@ -55,6 +55,7 @@ def build(preset: str, dtype_name: str):
 
 async def measure_scene(model, seed: int) -> dict:
     from drivepi.clients.wire import encode_scene, scene_id
+    from drivepi.model.drivepi import head_maps_nbytes
     from drivepi.model.world import generate_scene
     from drivepi.service.engine import Engine, EngineConfig
 
@@ -84,9 +85,6 @@ async def measure_scene(model, seed: int) -> dict:
 
     kv = size((*prefix.keys, *prefix.values))
     heads = sum(a.nbytes for a in (entry.occupancy, entry.flow) if a is not None)
-
-    maps = () if prefix.heads is None else (prefix.heads.features, prefix.heads.dense, prefix.heads.motion,
-                                            prefix.heads.returns)
     return {
         "scene_body_bytes": len(body),
         "lidar_points": 0 if scene.lidar_points is None else int(len(scene.lidar_points)),
@@ -100,7 +98,7 @@ async def measure_scene(model, seed: int) -> dict:
         "vision_hidden_bytes": size((prefix.vision_hidden,)),
         "bev_bytes": size((prefix.bev,)),
         "lidar_image_bytes": size(prefix.lidar_images.values()),
-        "head_map_bytes": size(maps),
+        "head_map_bytes": 0 if prefix.heads is None else head_maps_nbytes(prefix.heads),
         "heads_bytes": heads,
         "preprocess_s": round(preprocess_s, 3),
         "prefill_s": round(prefill_s, 3),

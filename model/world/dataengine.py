@@ -219,8 +219,9 @@ def describe_occupancy(labels: np.ndarray, flow: np.ndarray, radius: float = 30.
 
 
 # Reading a layout off a grid: a cross road shows as road reaching at least ARM_LENGTH beyond the main road's
-# band (its longest unbroken stretch), every metre of it holding ARM_MIN_AREA of road (a kerb's rounded corner reaches only its 3–7 m
-# radius). Chosen on the training world's true grids (95 % right there; the junction can lie beyond the grid).
+# band (its longest unbroken stretch), every metre of it holding ARM_MIN_AREA of road (a kerb's rounded
+# corner reaches only its 3–7 m radius). Chosen on the training world's true grids (95 % right there; the
+# junction can lie beyond the grid).
 ARM_LENGTH = 9  # m
 ARM_MIN_AREA = 2.5  # m² of road per metre of offset
 

@@ -76,8 +76,7 @@ class RunningKV:
     def add(self, cache: DynamicCache, real: torch.Tensor, prefix_length: int) -> None:
         """Append rows from a joiners' cache of their questions [n, kv_heads, T, head_dim] per layer (after their
         prefixes, all ``prefix_length`` long), with which columns are real [n, T]."""
-        own = real
-        count, width = own.shape
+        count, width = real.shape
         keys = [layer.keys for layer in cache.layers]
         self._reserve(self.size + count, width + 1, like=keys)
         rows = slice(self.size, self.size + count)
@@ -86,7 +85,7 @@ class RunningKV:
         for store, new in zip(self.values, (layer.values for layer in cache.layers)):
             store[rows, :, :width] = new
         self.valid[rows] = False
-        self.valid[rows, :width] = own
+        self.valid[rows, :width] = real
         self.lengths[rows] = width
         self.positions[rows] = prefix_length + real.sum(dim=1)
         self.size += count
