@@ -11,8 +11,10 @@ forward is the same with several queries per row: each reads the whole prefix an
 tokens (so no joiner copies its scene's prefix KV to extend it). transformers calls
 the function for every attention layer; without a ``shared_prefix`` it is transformers' SDPA path.
 
-FlashInfer's cascade attention and SGLang's shared-prefix decoding do this on GPUs with fused kernels;
-no kernel here: a few batched matmuls per scene, which is what this CPU needs.
+The scenes' prefixes are stacked, so one batched product per layer serves every scene: per scene, a
+step of 4 scenes spent more in ~20 small ops' dispatch (and the GIL the event loop wants) than in their
+arithmetic. FlashInfer's cascade attention and SGLang's shared-prefix decoding do this on GPUs with fused
+kernels; no kernel here: a few batched matmuls, which is what this CPU needs.
 """
 
 from __future__ import annotations
@@ -29,12 +31,50 @@ ATTENTION = "drivepi_sdpa"  # the model's attention implementation: SDPA, plus s
 
 @dataclass
 class SharedPrefix:
-    """The prefixes a decode step's rows read: per scene its KV per layer ([1, kv_heads, P, head_dim]) and
-    its rows (long [n]); every row reads exactly one, all of the same length P."""
+    """The prefixes a step's rows read, stacked so that one matrix product serves every scene.
 
-    keys: list[list[torch.Tensor]]
-    values: list[list[torch.Tensor]]
-    rows: list[torch.Tensor]
+    Rows are cut into groups of one size, each group's rows all on one scene: per layer ``keys`` and
+    ``values`` hold each group's scene KV [groups, kv_heads, P, head_dim] (float32), ``slots`` [groups, size]
+    the rows of each group (a short group repeats its last row), ``place`` [B] each row's index in
+    ``slots`` flattened. Build it with :meth:`build`.
+    """
+
+    keys: list[torch.Tensor]
+    values: list[torch.Tensor]
+    slots: torch.Tensor
+    place: torch.Tensor
+
+    @classmethod
+    def build(cls, keys: list[list[torch.Tensor]], values: list[list[torch.Tensor]],
+              rows: list[list[int]]) -> SharedPrefix:
+        """From each scene's KV per layer ([1, kv_heads, P, head_dim]) and the rows that read it (every row
+        reads exactly one scene, all of the same length P)."""
+        size = group_size([len(r) for r in rows])
+        groups = [(scene, scene_rows[start : start + size]) for scene, scene_rows in enumerate(rows)
+                  for start in range(0, len(scene_rows), size)]
+        device = keys[0][0].device
+        slots = torch.tensor([chunk + chunk[-1:] * (size - len(chunk)) for _, chunk in groups], device=device)
+        place = torch.empty(sum(len(r) for r in rows), dtype=torch.long)
+        for index, (_, chunk) in enumerate(groups):
+            place[chunk] = torch.arange(index * size, index * size + len(chunk))
+
+        def stacked(per_scene: list[list[torch.Tensor]]) -> list[torch.Tensor]:
+            layers = [[per_scene[scene][layer] for scene, _ in groups] for layer in range(len(per_scene[0]))]
+            return [(parts[0] if len(parts) == 1 else torch.cat(parts)).float() for parts in layers]
+
+        return cls(stacked(keys), stacked(values), slots, place.to(device))
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (*self.keys, *self.values))
+
+
+def group_size(counts: list[int]) -> int:
+    """The group size for scenes read by ``counts`` rows: each group reads its scene's KV once and computes
+    ``size`` rows against it, padded or not, so a step costs about groups + slots; the size minimising that
+    (one group per scene when their counts are even, smaller groups when one scene holds most rows); of equal
+    costs the largest, which copies the fewest prefixes."""
+    return min(range(1, max(counts) + 1), key=lambda size: (sum(-(-n // size) * (1 + size) for n in counts), -size))
 
 
 def _partial(scores: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -63,16 +103,18 @@ def shared_prefix_attention(module: torch.nn.Module, query: torch.Tensor, key: t
     mask = attention_mask[:, :, None].expand(-1, -1, heads // groups, -1, -1).reshape(batch, 1, -1, key.shape[2])
     own = own.masked_fill(~mask, float("-inf"))
     top_own, sum_own, out_own = _partial(own, value.float())
-    top_pre, sum_pre, out_pre = torch.empty_like(top_own), torch.empty_like(sum_own), torch.empty_like(out_own)
-    layer = module.layer_idx
-    for keys, values, rows in zip(shared_prefix.keys, shared_prefix.values, shared_prefix.rows):
-        n = len(rows)
-        q_scene = q[rows].transpose(0, 1).reshape(groups, n * q.shape[2], dim)  # every row of the scene at once
-        scores = torch.matmul(q_scene, keys[layer][0].float().transpose(-1, -2))  # (kv, n·G·L, P)
-        top, total, out = _partial(scores, values[layer][0].float())
-        top_pre[rows] = top.view(groups, n, -1, 1).transpose(0, 1)
-        sum_pre[rows] = total.view(groups, n, -1, 1).transpose(0, 1)
-        out_pre[rows] = out.view(groups, n, -1, dim).transpose(0, 1)
+    layer, slots = module.layer_idx, shared_prefix.slots
+    groups_n, size = slots.shape
+    # Every group's rows against its scene's prefix in one batched product: (groups, kv, size·G·L, P).
+    grouped = q[slots].transpose(1, 2).reshape(groups_n, groups, size * q.shape[2], dim)
+    scores = torch.matmul(grouped, shared_prefix.keys[layer].transpose(-1, -2))
+    parts = _partial(scores, shared_prefix.values[layer])
+
+    def by_row(part: torch.Tensor) -> torch.Tensor:
+        ungrouped = part.view(groups_n, groups, size, q.shape[2], -1).transpose(1, 2)
+        return ungrouped.reshape(groups_n * size, groups, q.shape[2], -1)[shared_prefix.place]
+
+    top_pre, sum_pre, out_pre = (by_row(part) for part in parts)
     top = torch.maximum(top_own, top_pre)
     own_scale, pre_scale = torch.exp(top_own - top), torch.exp(top_pre - top)
     out = (out_own * own_scale + out_pre * pre_scale) / (sum_own * own_scale + sum_pre * pre_scale)

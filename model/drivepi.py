@@ -165,9 +165,8 @@ def share_prefixes(prefixes: Sequence[PrefixState]) -> SharedPrefix:
     scenes: dict[int, tuple[PrefixState, list[int]]] = {}
     for row, prefix in enumerate(prefixes):
         scenes.setdefault(id(prefix), (prefix, []))[1].append(row)
-    device = prefixes[0].keys[0].device
-    return SharedPrefix([p.keys for p, _ in scenes.values()], [p.values for p, _ in scenes.values()],
-                        [torch.tensor(rows, device=device) for _, rows in scenes.values()])
+    return SharedPrefix.build([p.keys for p, _ in scenes.values()], [p.values for p, _ in scenes.values()],
+                              [rows for _, rows in scenes.values()])
 
 
 @dataclass
@@ -418,13 +417,15 @@ class DrivePI(PreTrainedModel):
 
     def text_embeddings(self, input_ids: torch.Tensor, inputs: HeadInputs | None = None,
                         answer_slots: torch.Tensor | None = None, noise: torch.Tensor | None = None,
-                        row_scene: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
+                        row_scene: torch.Tensor | None = None,
+                        row_sample: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
         """Token embeddings [R, L, C_l] of text rows with their grounding, and what the heads say about each row.
 
         ``inputs`` are the head inputs of the rows' S scenes (R / S rows per scene, scene by scene, as
         ``DynamicCache.batch_repeat_interleave`` lays out a scene's questions, unless ``row_scene`` [R] names
         each row's); ``answer_slots`` [R] the column of each row's answer slot (a question forward; None for
-        decode steps, which carry no grounding); ``noise`` the action head's noise [S, 1, 6, 2] for the plans.
+        decode steps, which carry no grounding); ``noise`` the action head's noise [S, K, 6, 2] for the plans,
+        row r's plan being sample ``row_sample[r]`` (default 0) of its scene (the scene's BEV read once for all).
         """
         embeds = self.llm.embed_tokens(input_ids)
         rows, cols, voxels = self.layout.written_positions(input_ids)
@@ -447,7 +448,7 @@ class DrivePI(PreTrainedModel):
             embeds = embeds.index_put((rows, cols), embeds[rows, cols] + added)
         if answer_slots is None or inputs is None:
             return embeds, None
-        facts = self._facts(inputs, scenes, rows, cols, readout, answer_slots, noise)
+        facts = self._facts(inputs, scenes, rows, cols, readout, answer_slots, noise, row_sample)
         if self.answer_slot is not None:
             slots = torch.arange(len(input_ids), device=input_ids.device)
             slot = self.answer_slot(facts)  # (R, C_l)
@@ -460,7 +461,8 @@ class DrivePI(PreTrainedModel):
 
     @torch.no_grad()
     def _facts(self, inputs: HeadInputs, scenes: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
-               readout: VoxelReadout | None, answer_slots: torch.Tensor, noise: torch.Tensor | None) -> HeadFacts:
+               readout: VoxelReadout | None, answer_slots: torch.Tensor, noise: torch.Tensor | None,
+               row_sample: torch.Tensor | None) -> HeadFacts:
         """Each row's plan, and the heads at the question's last written position (before its answer slot)."""
         count, device = len(answer_slots), answer_slots.device
         last = torch.full((count,), -1, dtype=torch.long, device=device)
@@ -476,8 +478,10 @@ class DrivePI(PreTrainedModel):
             picked = last[has]
             probs[has], label[has], flow[has] = readout.probs[picked], readout.label[picked], readout.flow[picked]
         action = self.heads["action"]
-        steps = action(inputs, 1, noise=noise)[:, 0].float()  # (S, 6, 2)
-        return HeadFacts(plan=steps[scenes], has_voxel=has, readout=VoxelReadout(probs, label, flow),
+        samples = 1 if noise is None else noise.shape[1]
+        steps = action(inputs, samples, noise=noise).float()  # (S, K, 6, 2)
+        sample = torch.zeros_like(scenes) if row_sample is None else row_sample
+        return HeadFacts(plan=steps[scenes, sample], has_voxel=has, readout=VoxelReadout(probs, label, flow),
                          ego=inputs.ego[scenes], ego_mask=inputs.ego_mask[scenes], command=inputs.command[scenes])
 
     def _text_positions(self) -> contextlib.AbstractContextManager:
@@ -487,13 +491,14 @@ class DrivePI(PreTrainedModel):
                      answer_slots: torch.Tensor | None = None, noise: torch.Tensor | None = None,
                      attention_mask: torch.Tensor | None = None, position_ids: torch.Tensor | None = None,
                      context: torch.Tensor | None = None, row_scene: torch.Tensor | None = None,
-                     shared_prefix: SharedPrefix | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
+                     shared_prefix: SharedPrefix | None = None,
+                     row_sample: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
         """Extend ``cache`` by text rows ``input_ids`` [R, L]: their last hidden states [R, L, C_l] and head facts.
 
         ``context`` [R, C_l] is each row's answer context (``HeadFacts.context``), for decode steps;
         ``shared_prefix`` the scenes' prefixes when ``cache`` holds only the rows' own tokens (attention.py).
         """
-        embeds, facts = self.text_embeddings(input_ids, inputs, answer_slots, noise, row_scene)
+        embeds, facts = self.text_embeddings(input_ids, inputs, answer_slots, noise, row_scene, row_sample)
         if context is not None:
             embeds = embeds + context[:, None].to(embeds.dtype)
         extra = {} if shared_prefix is None else {"shared_prefix": shared_prefix}
@@ -546,7 +551,7 @@ class DrivePI(PreTrainedModel):
         The prefixes are read in place (shared-prefix attention, each scene's once for all its rows), not
         copied into the cache; the questions sit at positions P … P + T − 1. Row r equals
         :meth:`start_answer` of ``prefixes[r]``, ``questions[r]`` and ``plan_seeds[r]``. The heads run once per
-        distinct (scene, seed): most questions on one scene share its readout maps and its plan.
+        scene, each row's plan one sample of its scene's (one per distinct seed).
         """
         count, device = len(questions), self.device
         longest = max(len(q) for q in questions)
@@ -559,20 +564,31 @@ class DrivePI(PreTrainedModel):
         mask = causal[None, None] & real[:, None, None, :]  # (R, 1, T, T); a pad query still sees its real tokens
         positions = (prefixes[0].length + columns).expand(count, -1)
         cache = DynamicCache(config=self.config.text_config)
-        # A seedless row draws its own plan noise, so it shares its heads' run with no one.
-        keys = [(id(p), seed if seed is not None else ("row", row)) for row, (p, seed) in enumerate(zip(prefixes, plan_seeds))]
-        entries = list(dict.fromkeys(keys))
-        row_scene = torch.tensor([entries.index(key) for key in keys], device=device)
-        firsts = [keys.index(key) for key in entries]
-        inputs = [self.head_inputs(prefixes[row]) for row in firsts]
+        # The heads read each scene once; each row's plan is one of its scene's samples: one per distinct seed,
+        # and one for each seedless row (which draws its own noise, so it shares its plan with no one).
+        scene_of = list({id(p): p for p in prefixes}.values())
+        row_scene = torch.tensor([next(i for i, p in enumerate(scene_of) if p is prefix) for prefix in prefixes],
+                                 device=device)
+        plans: list[list[int | tuple[str, int]]] = [[] for _ in scene_of]
+        row_sample = []
+        for row, (scene, seed) in enumerate(zip(row_scene.tolist(), plan_seeds)):
+            key = seed if seed is not None else ("row", row)
+            if key not in plans[scene]:
+                plans[scene].append(key)
+            row_sample.append(plans[scene].index(key))
+        noise = torch.zeros(len(scene_of), max(len(keys) for keys in plans), NUM_WAYPOINTS, 2)
+        for scene, keys in enumerate(plans):
+            for sample, key in enumerate(keys):
+                noise[scene, sample] = (plan_noise(key, 1)[0, 0] if isinstance(key, int)
+                                        else torch.randn(NUM_WAYPOINTS, 2))
+        inputs = [self.head_inputs(prefix) for prefix in scene_of]
         batch_inputs = inputs[0] if len(inputs) == 1 else HeadInputs(*(
             None if getattr(inputs[0], name) is None else torch.cat([getattr(i, name) for i in inputs])
             for name in ("features", "ego", "ego_mask", "command", "dense", "motion", "returns")))
-        noise = torch.cat([plan_noise(plan_seeds[row], 1) if plan_seeds[row] is not None
-                           else torch.randn(1, 1, NUM_WAYPOINTS, 2) for row in firsts])
         hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise, attention_mask=mask,
                                           position_ids=positions, row_scene=row_scene,
-                                          shared_prefix=share_prefixes(prefixes))
+                                          shared_prefix=share_prefixes(prefixes),
+                                          row_sample=torch.tensor(row_sample, device=device))
         logits = self.next_token_logits(hidden[torch.arange(count, device=device), lengths - 1])
         return cache, real, logits, facts
 

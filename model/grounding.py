@@ -239,7 +239,10 @@ class TextAdapter(nn.Module):
 
     Written here rather than with PEFT: PEFT renames the wrapped weights (``base_layer``), which would break
     every checkpoint saved so far, and the adapter must be off for the prefix forward (scene tokens), on
-    for question and decode forwards — a switch (:meth:`active`) around the forward, applied by hooks.
+    for question and decode forwards — a switch (:meth:`active`) around the forward. Each projection's own
+    ``forward`` is replaced (its parameters keep their names). Without gradients (serving) a text forward
+    multiplies by ``W + B·A``, merged once per weight version, instead of adding the delta's two small
+    products: on the tiny preset the deltas and their hooks were an eighth of a decode step.
     """
 
     projections = ("self_attn.q_proj", "self_attn.k_proj", "self_attn.v_proj", "self_attn.o_proj",
@@ -252,22 +255,41 @@ class TextAdapter(nn.Module):
         # Per thread: the engine's background lane runs a prefix forward (adapter off) while its decode
         # lane runs text forwards (on) on the same model.
         self._switch = threading.local()
+        self._merged: dict[str, tuple[tuple[int, ...], torch.Tensor]] = {}
         for index, layer in enumerate(llm.layers):
             for name in self.projections:
                 linear = layer.get_submodule(name)
                 key = f"{index}_{name.replace('.', '_')}"
                 self.deltas[key] = LowRankDelta(linear.in_features, linear.out_features, rank)
-                linear.register_forward_hook(self._hook(key))
+                linear.forward = self._adapted(key, linear)
 
     @property
     def on(self) -> bool:
         """Whether text forwards of the calling thread are running (the adapter applies)."""
         return getattr(self._switch, "on", False)
 
-    def _hook(self, key: str):
-        def add_delta(module: nn.Module, args: tuple[torch.Tensor, ...], output: torch.Tensor) -> torch.Tensor:
-            return output + self.deltas[key](args[0]) if self.on else output
-        return add_delta
+    def _adapted(self, key: str, linear: nn.Linear) -> Callable[[torch.Tensor], torch.Tensor]:
+        delta = self.deltas[key]
+
+        def forward(x: torch.Tensor) -> torch.Tensor:
+            if not self.on:
+                return nn.functional.linear(x, linear.weight, linear.bias)
+            if torch.is_grad_enabled():
+                return nn.functional.linear(x, linear.weight, linear.bias) + delta(x)
+            return nn.functional.linear(x, self.merged_weight(key, linear), linear.bias)
+        return forward
+
+    def merged_weight(self, key: str, linear: nn.Linear) -> torch.Tensor:
+        """``W + B·A`` of one projection, recomputed when any of the three changes (a load, a training step)."""
+        delta = self.deltas[key]
+        parts = (linear.weight, delta.up.weight, delta.down.weight)
+        version = tuple(p._version for p in parts) + tuple(p.data_ptr() for p in parts)
+        cached = self._merged.get(key)
+        if cached is None or cached[0] != version:
+            with torch.inference_mode(False), torch.no_grad():  # a plain tensor, usable outside inference mode
+                weight = linear.weight.float() + delta.up.weight.float() @ delta.down.weight.float()
+            cached = self._merged[key] = (version, weight.to(linear.weight.dtype))
+        return cached[1]
 
     @contextlib.contextmanager
     def active(self) -> Iterator[None]:

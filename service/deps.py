@@ -22,14 +22,18 @@ from .schemas import InferRequest
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 
 
-def get_runtime(request: Request) -> Runtime:
+# The cheap dependencies are async: FastAPI runs a plain ``def`` one in its thread pool, and three hops to a
+# worker thread per answer request cost more (in the GIL the decode lane needs too) than their own work.
+
+
+async def get_runtime(request: Request) -> Runtime:
     return request.app.state.runtime
 
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
 
-def get_engine(runtime: RuntimeDep) -> Engine:
+async def get_engine(runtime: RuntimeDep) -> Engine:
     """The engine, or 503 while the server loads, warms up or drains."""
     if runtime.phase == DRAINING:
         raise ApiError(503, "draining", "the server is shutting down; retry on another replica", {"Retry-After": "1"})
@@ -44,7 +48,7 @@ def get_engine(runtime: RuntimeDep) -> Engine:
 EngineDep = Annotated[Engine, Depends(get_engine)]
 
 
-def deadline(runtime: RuntimeDep) -> float:
+async def deadline(runtime: RuntimeDep) -> float:
     """The monotonic time by which this request must be answered."""
     return time.monotonic() + runtime.settings.request_timeout_s
 

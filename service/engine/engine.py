@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -46,6 +47,7 @@ from .scheduler import Scheduler, StepPlan
 
 log = logging.getLogger("drivepi.engine")
 LANES = ("decode", "background")
+GIL_SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass
@@ -99,6 +101,10 @@ class Engine:
     # -------------------------------------------------------------------------------- lifecycle
 
     def start(self) -> None:
+        # The lanes and the server's event loop share the GIL, and a decode step drops it in each of its ~3000
+        # torch ops: with Python's 5 ms switch interval, a thread that takes it meanwhile may keep it that long
+        # (a third of a step). Measured through HTTP at 32 concurrent: 0.5 ms gives +7 % tokens/s.
+        sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
         self._threads = [threading.Thread(target=self._loop, args=(lane,), name=f"drivepi-engine-{lane or 'all'}",
                                           daemon=True) for lane in self.lanes]
         for thread in self._threads:

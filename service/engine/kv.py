@@ -5,9 +5,9 @@ and on the tiny preset at 32 running that copy was two thirds of the step. Then,
 the step was bound by reading the KV: every row held (and read) its own copy of its scene's 503-token
 prefix. Here a row holds only what follows the prefix — its question and its answer — in one store per
 layer [rows, kv_heads, columns, head_dim], from column 0, and a step writes each row's new token at that
-row's own length; the prefixes stay where the scene cache keeps them (``PrefixState``, shared, never
-copied) and each step's attention reads each one once for all the rows on it
-(:mod:`drivepi.model.attention`). Rows grow by doubling and columns by blocks, so the store is copied
+row's own length; the prefixes stay where the scene cache keeps them (``PrefixState``), and each step's
+attention reads each one once for all the rows on it (:mod:`drivepi.model.attention`), from one stack of
+the running scenes' prefixes, built when the rows' scenes change (a join or a leave), not every step. Rows grow by doubling and columns by blocks, so the store is copied
 only when it grows. A sequence that leaves hands its row to the last one (one row moves, not the batch).
 Joiners' questions are right-padded to their longest, so a row can hold pads between its question and
 its answer: ``valid`` masks them out of attention.
@@ -38,14 +38,18 @@ class RunningKV:
         self.lengths = torch.zeros(0, dtype=torch.long)  # [rows]: columns used (real or pad)
         self.positions = torch.zeros(0, dtype=torch.long)  # [rows]: real tokens with the prefix, the next position
         self.size = 0  # rows in use
+        # The last step's prefixes, stacked (SharedPrefix): rebuilt only when the rows' scenes change.
+        self.shared: SharedPrefix | None = None
+        self._shared_rows: list[PrefixState] = []
 
     def __len__(self) -> int:
         return self.size
 
     @property
     def nbytes(self) -> int:
-        """The store's own bytes (the prefixes belong to the scene cache)."""
-        return sum(t.numel() * t.element_size() for t in (*self.keys, *self.values))
+        """The store's own bytes and its stacked copy of the prefixes (they belong to the scene cache)."""
+        stacked = self.shared.nbytes if self.shared is not None else 0
+        return stacked + sum(t.numel() * t.element_size() for t in (*self.keys, *self.values))
 
     def _reserve(self, rows: int, columns: int, like: list[torch.Tensor] | None = None) -> None:
         """Grow the store (copying what it holds) to at least ``rows`` × ``columns``."""
@@ -124,8 +128,10 @@ class RunningKV:
         rows = torch.arange(size, device=columns.device)
         self.valid[rows, columns] = True
         layers = [_InPlaceLayer(k, v, rows, columns, width) for k, v in zip(self.keys, self.values)]
-        return (Cache(layers=layers), self.valid[:size, None, None, :width], self.positions[:size, None].clone(),
-                share_prefixes(prefixes))
+        if self.shared is None or len(prefixes) != len(self._shared_rows) or any(
+                a is not b for a, b in zip(prefixes, self._shared_rows)):
+            self.shared, self._shared_rows = share_prefixes(prefixes), list(prefixes)
+        return Cache(layers=layers), self.valid[:size, None, None, :width], self.positions[:size, None].clone(), self.shared
 
     def advance(self) -> None:
         self.lengths[: self.size] += 1

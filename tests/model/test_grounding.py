@@ -246,3 +246,25 @@ def test_a_vanishing_temperature_samples_the_greedy_token_even_with_masked_logit
     broken[3] = float("nan")
     with pytest.raises(RuntimeError):
         sampler.sample(broken)
+
+
+def test_a_served_text_forward_multiplies_by_the_merged_adapter_weight():
+    config = DrivePIConfig.from_preset("tiny")
+    net = build_model(config, load_tokenizer(DEFAULT_DIR), seed=0)
+    adapter, linear = net.text_adapter, net.llm.layers[1].mlp.down_proj
+    delta = adapter.deltas["1_mlp_down_proj"]
+    torch.nn.init.normal_(delta.up.weight, std=0.05)
+    x = torch.randn(3, linear.in_features)
+    with adapter.active():
+        trained = linear(x)  # grad enabled: base + the delta's own products, so the delta learns
+        with torch.inference_mode():
+            served = linear(x)
+        with torch.no_grad():
+            delta.up.weight.mul_(2)  # a training step moves the delta: the merged weight follows
+        with torch.inference_mode():
+            moved = linear(x)
+    assert trained.requires_grad
+    torch.testing.assert_close(served, trained.detach(), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(moved, (linear(x) + delta(x)).detach(), atol=1e-5, rtol=1e-5)  # off + the new delta
+    with torch.inference_mode():
+        torch.testing.assert_close(linear(x), torch.nn.functional.linear(x, linear.weight, linear.bias))  # off: the base

@@ -51,9 +51,11 @@ def test_a_step_writes_each_row_at_its_own_length_in_place_masks_pads_and_shares
     assert seen[0, 0, :, 0].tolist() == [1, 1, 1, -1, -1, 7] and seen[1, 0, :, 0].tolist() == [2, 2, 2, 2, 2, 7]
     assert mask[:, 0, 0].tolist()[0] == [True, True, True, False, False, True]
     assert kv.values[1][0, 0, 5, 0] == 70.0  # every layer, keys and values
-    # Each scene's prefix once, with the rows that read it; not copied.
-    assert [r.tolist() for r in shared.rows] == [[0, 2], [1]]
-    assert shared.keys[0][0] is a.keys[0] and shared.values[1][1] is b.values[1]
+    # Each scene's prefix once, stacked, with the rows that read it (b's one row padded to the group size).
+    assert shared.slots.tolist() == [[0, 2], [1, 1]] and shared.place.tolist() == [0, 2, 1]
+    assert torch.equal(shared.keys[0][0], a.keys[0][0]) and torch.equal(shared.values[1][1], b.values[1][0])
+    # The stack is kept while the rows' scenes stay as they are.
+    assert decode_step(kv, 8.0, [a, b, a])[3] is shared
 
 
 def test_joining_and_leaving_move_single_rows_and_keep_the_others():
@@ -71,7 +73,8 @@ def test_joining_and_leaving_move_single_rows_and_keep_the_others():
     seen, mask, _, shared = decode_step(kv, 8.0, prefixes)
     assert seen[0, 0, :, 0].tolist() == [5, 5, 5, 5, 8] and seen[1, 0, :, 0].tolist()[:4] == [2, 2, 9, 8]
     assert mask[1, 0, 0].tolist() == [True, True, True, True, False]
-    assert [r.tolist() for r in shared.rows] == [[0, 2], [1]]
+    assert shared.slots.tolist() == [[0, 2], [1, 1]]  # rebuilt for rows b, a, b: b's prefix first
+    assert torch.equal(shared.keys[0][0], b.keys[0][0]) and torch.equal(shared.keys[0][1], a.keys[0][0])
     assert kv.keep([]) == [] and kv.size == 0 and kv.nbytes == 0  # an idle engine holds no KV
 
 
