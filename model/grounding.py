@@ -372,6 +372,14 @@ def _token_texts(tokenizer: PreTrainedTokenizerBase) -> tuple[str, ...]:
     return tuple(tokenizer.decode([index]) for index in range(len(tokenizer)))
 
 
+@functools.lru_cache(maxsize=256)
+def _choice_tokens(tokenizer: PreTrainedTokenizerBase, so_far: str, options: tuple[str, ...]) -> torch.Tensor:
+    """The tokens that keep one of ``options`` open after ``so_far``: a scan of the whole vocabulary, so kept
+    (a caption's choices meet the same few prefixes in every answer, and the scan was 7 % of a decode step)."""
+    return torch.tensor([i for i, piece in enumerate(_token_texts(tokenizer))
+                         if piece and any(option.startswith(so_far + piece) for option in options)], dtype=torch.long)
+
+
 class AnswerWriter:
     """Writes the heads' numbers into one answer: after a cue, the next tokens are the heads', not sampled;
     at a caption's choice points the sampled token is kept to the allowed phrases.
@@ -432,9 +440,7 @@ class AnswerWriter:
         if self.choice is None:
             return logits
         so_far, options = self.choice
-        texts = _token_texts(self.tokenizer)
-        allowed = [i for i, piece in enumerate(texts)
-                   if piece and any(option.startswith(so_far + piece) for option in options)]
+        allowed = _choice_tokens(self.tokenizer, so_far, options).to(logits.device)
         masked = torch.full_like(logits, float("-inf"))
         masked[allowed] = logits[allowed]
         return masked
