@@ -365,8 +365,9 @@ class DrivePI(PreTrainedModel):
         Outside autograd the result is kept on the prefix (a prefix never changes once encoded), so every
         question about a cached scene reads the same maps without recomputing them.
         """
-        if prefix.heads is not None:
-            return prefix.heads
+        kept = prefix.heads  # read once: the scene cache may shed it from another thread meanwhile
+        if kept is not None:
+            return kept
         features = self.bev_decoder(prefix.vision_hidden, prefix.bev)
         dense = None if self.dense_neck is None else self.dense_neck(features, prefix.bev)
         inputs = HeadInputs(features, prefix.ego, prefix.ego_mask, prefix.command, dense,
