@@ -582,10 +582,7 @@ class DrivePI(PreTrainedModel):
             for sample, key in enumerate(keys):
                 noise[scene, sample] = (plan_noise(key, 1)[0, 0] if isinstance(key, int)
                                         else torch.randn(NUM_WAYPOINTS, 2))
-        inputs = [self.head_inputs(prefix) for prefix in scene_of]
-        batch_inputs = inputs[0] if len(inputs) == 1 else HeadInputs(*(
-            None if getattr(inputs[0], name) is None else torch.cat([getattr(i, name) for i in inputs])
-            for name in ("features", "ego", "ego_mask", "command", "dense", "motion", "returns")))
+        batch_inputs = HeadInputs.concat([self.head_inputs(prefix) for prefix in scene_of])
         hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise, attention_mask=mask,
                                           position_ids=positions, row_scene=row_scene,
                                           shared_prefix=share_prefixes(prefixes),

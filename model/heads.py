@@ -9,7 +9,8 @@ inputs)`` what the API returns. The occupancy and flow heads also answer for a f
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -73,6 +74,14 @@ class HeadInputs:
     def voxel_features(self) -> torch.Tensor:
         """The dense neck's map, or F_out without a neck."""
         return self.features if self.dense is None else self.dense
+
+    @classmethod
+    def concat(cls, parts: Sequence[HeadInputs]) -> HeadInputs:
+        """Several scenes' inputs as one batch (the parts themselves when there is one)."""
+        if len(parts) == 1:
+            return parts[0]
+        return cls(*(None if getattr(parts[0], f.name) is None else torch.cat([getattr(p, f.name) for p in parts])
+                     for f in fields(cls)))
 
 
 @dataclass
