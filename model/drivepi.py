@@ -567,9 +567,9 @@ class DrivePI(PreTrainedModel):
         cache = DynamicCache(config=self.config.text_config)
         # The heads read each scene once; each row's plan is one of its scene's samples: one per distinct seed,
         # and one for each seedless row (which draws its own noise, so it shares its plan with no one).
-        scene_of = list({id(p): p for p in prefixes}.values())
-        row_scene = torch.tensor([next(i for i, p in enumerate(scene_of) if p is prefix) for prefix in prefixes],
-                                 device=device)
+        scene_index: dict[int, int] = {}
+        row_scene = torch.tensor([scene_index.setdefault(id(p), len(scene_index)) for p in prefixes], device=device)
+        scene_of = list({id(p): p for p in prefixes}.values())  # in scene_index's order: first appearance
         plans: list[list[int | tuple[str, int]]] = [[] for _ in scene_of]
         row_sample = []
         for row, (scene, seed) in enumerate(zip(row_scene.tolist(), plan_seeds)):

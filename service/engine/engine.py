@@ -101,7 +101,7 @@ class Engine:
     # -------------------------------------------------------------------------------- lifecycle
 
     def start(self) -> None:
-        # The lanes and the server's event loop share the GIL, and a decode step drops it in each of its ~3000
+        # The lanes and the server's event loop share the GIL, and a decode step drops it in each of its ~1600
         # torch ops: with Python's 5 ms switch interval, a thread that takes it meanwhile may keep it that long
         # (a third of a step). Measured through HTTP at 32 concurrent: 0.5 ms gives +7 % tokens/s.
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))

@@ -7,8 +7,8 @@ prefix. Here a row holds only what follows the prefix — its question and its a
 layer [rows, kv_heads, columns, head_dim], from column 0, and a step writes each row's new token at that
 row's own length; the prefixes stay where the scene cache keeps them (``PrefixState``), and each step's
 attention reads each one once for all the rows on it (:mod:`drivepi.model.attention`), from one stack of
-the running scenes' prefixes, built when the rows' scenes change (a join or a leave), not every step. Rows grow by doubling and columns by blocks, so the store is copied
-only when it grows. A sequence that leaves hands its row to the last one (one row moves, not the batch).
+the running scenes' prefixes, built when the rows' scenes change (a join or a leave), not every step.
+Rows grow by doubling and columns by blocks, so the store is copied only when it grows. A sequence that leaves hands its row to the last one (one row moves, not the batch).
 Joiners' questions are right-padded to their longest, so a row can hold pads between its question and
 its answer: ``valid`` masks them out of attention.
 """
