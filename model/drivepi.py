@@ -18,8 +18,9 @@ Example::
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -91,6 +92,8 @@ class PrefixState:
     # What the heads read, kept once computed outside autograd (DrivePI.head_inputs): the dense neck is a few
     # convolutions over the whole map, too dear to rerun for every question about the same scene.
     heads: HeadInputs | None = field(default=None, repr=False, compare=False)
+    # Held while ``heads`` is computed: two engine lanes asking for a new scene's maps at once compute them once.
+    heads_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False, compare=False)
 
     @property
     def length(self) -> int:
@@ -102,8 +105,7 @@ class PrefixState:
 
     @property
     def nbytes(self) -> int:
-        tensors = [*self.keys, *self.values, self.vision_hidden, self.ego, self.ego_mask, self.command, self.bev,
-                   self.motion, self.returns]
+        tensors = [*self.keys, *self.values, *(getattr(self, name) for name in _SCENE_TENSORS)]
         heads = self.heads  # read once: the scene cache may shed it from another thread
         return sum(t.numel() * t.element_size() for t in tensors if t is not None) + (
             0 if heads is None else head_maps_nbytes(heads))
@@ -113,9 +115,8 @@ class PrefixState:
         def take(t: torch.Tensor) -> torch.Tensor:
             return t[index : index + 1].clone()
 
-        return PrefixState([take(k) for k in self.keys], [take(v) for v in self.values], take(self.vision_hidden),
-                           take(self.ego), take(self.ego_mask), take(self.command),
-                           *(None if t is None else take(t) for t in (self.bev, self.motion, self.returns)))
+        return PrefixState([take(k) for k in self.keys], [take(v) for v in self.values],
+                           *(None if t is None else take(t) for t in (getattr(self, n) for n in _SCENE_TENSORS)))
 
     @staticmethod
     def concat(states: Sequence[PrefixState]) -> PrefixState:
@@ -124,9 +125,8 @@ class PrefixState:
         return PrefixState(
             [torch.cat([s.keys[i] for s in states]) for i in layers],
             [torch.cat([s.values[i] for s in states]) for i in layers],
-            *(torch.cat([getattr(s, name) for s in states]) for name in ("vision_hidden", "ego", "ego_mask", "command")),
             *(None if getattr(states[0], name) is None else torch.cat([getattr(s, name) for s in states])
-              for name in ("bev", "motion", "returns")),
+              for name in _SCENE_TENSORS),
         )
 
     @property
@@ -137,6 +137,11 @@ class PrefixState:
     def cache(self) -> DynamicCache:
         """A fresh KV cache holding a *copy* of the prefix: forward mutates the cache it is given."""
         return DynamicCache(ddp_cache_data=[(k.clone(), v.clone()) for k, v in zip(self.keys, self.values)])
+
+
+# The per-scene tensors of a PrefixState after its KV, in field order (a new field is stacked, selected and
+# counted with the rest).
+_SCENE_TENSORS = tuple(f.name for f in fields(PrefixState) if f.init and f.name not in ("keys", "values", "heads"))
 
 
 def agents_only(flow: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -368,13 +373,19 @@ class DrivePI(PreTrainedModel):
         kept = prefix.heads  # read once: the scene cache may shed it from another thread meanwhile
         if kept is not None:
             return kept
+        if torch.is_grad_enabled():
+            return self._compute_head_inputs(prefix)
+        with prefix.heads_lock:
+            kept = prefix.heads
+            if kept is None:  # not computed by another lane while this one waited
+                kept = prefix.heads = self._compute_head_inputs(prefix)
+            return kept
+
+    def _compute_head_inputs(self, prefix: PrefixState) -> HeadInputs:
         features = self.bev_decoder(prefix.vision_hidden, prefix.bev)
         dense = None if self.dense_neck is None else self.dense_neck(features, prefix.bev)
-        inputs = HeadInputs(features, prefix.ego, prefix.ego_mask, prefix.command, dense,
-                            **self.lidar_maps(prefix.lidar_images))
-        if not torch.is_grad_enabled():
-            prefix.heads = inputs
-        return inputs
+        return HeadInputs(features, prefix.ego, prefix.ego_mask, prefix.command, dense,
+                          **self.lidar_maps(prefix.lidar_images))
 
     # ------------------------------------------------------------------------------------------ heads
 

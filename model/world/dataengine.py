@@ -188,8 +188,8 @@ def describe_occupancy(labels: np.ndarray, flow: np.ndarray, radius: float = 30.
 
     Each agent is a connected group (8-neighbours in the bird's-eye view) of movable-class voxels of at
     least ``min_cells`` cells, named by its most common class (a predicted car is often part car, part
-    truck); it stands at the group's centroid and moves at its mean flow. So the model's captions can
-    state what its own occupancy and flow heads predict (``grounding.py``).
+    truck); it stands at the group's centroid and moves at its voxels' median flow speed. So the model's
+    captions can state what its own occupancy and flow heads predict (``grounding.py``).
     Returns (nearest objects, counts per class, traffic cones present, barriers present).
     """
     from scipy import ndimage
@@ -210,7 +210,10 @@ def describe_occupancy(labels: np.ndarray, flow: np.ndarray, radius: float = 30.
         x, y = x_centres[cells[:, 0]].mean(), y_centres[cells[:, 1]].mean()
         distance = float(np.hypot(x, y))
         if distance <= radius:
-            speed = float(np.linalg.norm(flow[voxels].astype(np.float64).mean(axis=0)))
+            # The median voxel speed, not the speed of the mean velocity: a predicted object's edge voxels
+            # carry little flow and a vector mean drags walkers below the moving threshold (seed-2000 scenes:
+            # 48 → 51 % of named objects right).
+            speed = float(np.median(np.linalg.norm(flow[voxels].astype(np.float64), axis=1)))
             found.append((distance, CaptionObject(name, round(distance, 1), _direction(x, y), _speed(speed))))
     found.sort(key=lambda item: item[0])
     ordered = {name: counts[name] for name in MOVABLE_CLASSES if name in counts}  # as the box captions list them

@@ -290,6 +290,35 @@ def test_written_positions_get_the_grounding_of_their_voxel(model, prefix):
     assert torch.allclose(embeddings((200, 45, 6))[close], model.llm.embed_tokens(torch.tensor(layout.occ_close_id)))
 
 
+def test_two_lanes_asking_for_a_new_scenes_maps_at_once_compute_them_once(model, prefix, monkeypatch):
+    import threading
+    import time
+
+    fresh = PrefixState.concat([prefix])  # no maps kept yet
+    computed, entered = [], threading.Event()
+    decode = model.bev_decoder.forward
+
+    def slow_decode(*args):
+        computed.append(1)
+        entered.set()
+        time.sleep(0.2)  # the second lane asks while the first is still computing
+        return decode(*args)
+
+    monkeypatch.setattr(model.bev_decoder, "forward", slow_decode)
+    got: list[HeadInputs] = []
+
+    @torch.no_grad()  # as the engine's lanes run (no_grad is per thread)
+    def lane() -> None:
+        got.append(model.head_inputs(fresh))
+
+    first = threading.Thread(target=lane)
+    first.start()
+    entered.wait(timeout=5)
+    lane()
+    first.join()
+    assert len(computed) == 1 and got[0] is got[1] is fresh.heads
+
+
 def test_occupancy_never_fills_the_ego_car(model, prefix):
     from drivepi.model.heads import ego_clearance
 

@@ -154,6 +154,20 @@ def test_the_occupancy_tells_the_same_story_as_the_boxes(truths):
     assert text.startswith("Nearby: ") and "In the grid: " in text
 
 
+def test_a_walker_whose_edge_voxels_carry_no_flow_is_still_stated_moving():
+    """A predicted object's speed is its voxels' median: the still edge voxels the flow head draws around a
+    pedestrian (here 2 of 5) do not drag its 0.3 m/s walk below the moving threshold, as a vector mean would."""
+    labels = np.full(wire.GRID_SHAPE, FREE_LABEL, dtype=np.uint8)
+    flow = np.zeros((*wire.GRID_SHAPE, 2), dtype=np.float32)
+    cells = [(110, 100), (111, 100), (112, 100), (109, 100), (113, 100)]  # 4–5 m ahead, one column each
+    for n, (i, j) in enumerate(cells):
+        labels[i, j, 3] = wire.CLASSES.index("pedestrian")
+        flow[i, j, 3] = (0.3, 0.0) if n < 3 else (0.0, 0.0)
+    (walker,), counts, _, _ = describe_occupancy(labels, flow)
+    assert (walker.name, walker.speed, counts) == ("pedestrian", 0.3, {"pedestrian": 1})
+    assert "walking at 0.3 m/s" in format_contents((walker,), counts, False, False)
+
+
 def test_ground_truth_round_trips_through_npz_without_pickle(tmp_path, truths):
     truth = truths[0]
     path = tmp_path / "truth.npz"
