@@ -34,7 +34,7 @@ from .drivepi import DrivePI, PrefixState
 from .generation import SamplingParams
 from .grounding import RowFacts, head_answer_text, plan_action
 from .metrics import PlanningAccumulator, QAAccumulator, bev_obstacles_from_boxes
-from .metrics.consistency import lidar_consistency
+from .metrics.consistency import lidar_consistency, near_returns
 from .metrics.ray import RayIoUAccumulator
 from .metrics.voxel import VoxelIoUAccumulator
 from .preprocess import preprocess
@@ -86,6 +86,7 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
     rays, voxels, planning, qa = RayIoUAccumulator(), VoxelIoUAccumulator(), PlanningAccumulator(), QAAccumulator()
     by_manoeuvre = {"turn": PlanningAccumulator(), "straight": PlanningAccumulator()}
     consistency: list[dict[str, float]] = []
+    status_by_returns: dict[bool, list[bool]] = {True: [], False: []}  # is a LiDAR return within a voxel?
     params = SamplingParams(max_new_tokens=config.max_new_tokens)
     for done, (seed, scene, truth) in enumerate(held_out_scenes(config), 1):
         prefix = model.encode(preprocess([scene], model.config))
@@ -103,10 +104,15 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
             records = [r for r in generate_qa(truth, np.random.default_rng(seed), qa_config) if r["task"] in TEXT_TASKS]
             heads_say = head_answers(model, prefix, heads.trajectory[0, 0], records)
             everyone = describe(truth, radius=CAPTION_TRUTH_RADIUS, max_objects=len(truth.boxes))
+            near = near_returns(scene.lidar_points)
             for record, head in zip(records, heads_say):
                 answer = model.generate(prefix, record["question"], params).text
                 reference = everyone if record["task"] == "caption" else record["answer"]
                 qa.update(record["task"], answer, reference, head)
+                if record["task"] == "status":
+                    (position,) = prompts.parse_positions(record["question"])
+                    status_by_returns[bool(near[position])].append(
+                        prompts.parse_status(answer) == prompts.parse_status(record["answer"]))
                 if record["task"] in SHORT_ANSWER_TASKS:
                     qa.update("exact", answer, record["answer"])
         if progress:
@@ -126,7 +132,11 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         "scenes": {"num_scenes": float(config.num_scenes), "seed": float(config.seed)},
     }
     if config.text:
-        report["text"] = qa.compute()
+        asked = sum(len(answers) for answers in status_by_returns.values())
+        report["text"] = {**qa.compute(), **{
+            f"status/{name}_accuracy": float(np.mean(status_by_returns[near]) * 100) if status_by_returns[near] else math.nan
+            for near, name in ((True, "near_returns"), (False, "beyond_returns"))},
+            "status/near_returns_share": float(len(status_by_returns[True]) / asked * 100) if asked else math.nan}
     return report
 
 
@@ -197,6 +207,11 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
             "",
             f"Captions: {_cell(text.get('caption/parsed'))} % parse back to facts; "
             f"{_cell(text.get('caption/facts'))} % of the facts they state are true",
+            "",
+            f"Status accuracy where a LiDAR return lies within a voxel of the asked one: "
+            f"{_cell(text.get('status/near_returns_accuracy'))} % ({_cell(text.get('status/near_returns_share'))} % "
+            f"of the questions); elsewhere (an object's far side or inside, or nothing): "
+            f"{_cell(text.get('status/beyond_returns_accuracy'))} %",
             "",
             "Action accuracy by true action (straight / left / right / stop): "
             + " / ".join(_cell(text.get(f"action/{name}")) for name in prompts.ACTION_NAMES),

@@ -32,6 +32,15 @@ def _voxels(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return index, inside
 
 
+def near_returns(points: np.ndarray) -> np.ndarray:
+    """bool [X, Y, Z]: voxels that hold a LiDAR return of ``points`` [P, ≥3] (any sweep) or touch one that does
+    (3×3×3). What the LiDAR says nothing about lies outside: the far side and inside of an object."""
+    index, inside = _voxels(np.asarray(points, dtype=np.float64)[:, :3])
+    hit = np.zeros(GRID_SHAPE, dtype=bool)
+    hit[tuple(index[inside].T)] = True
+    return ndimage.maximum_filter(hit, size=3, mode="constant", cval=False)
+
+
 def seen_free(returns: np.ndarray, origin: tuple[float, float, float] = LIDAR_ORIGIN,
               chunk: int = 4096) -> np.ndarray:
     """bool [X, Y, Z]: voxels a ray from ``origin`` to one of ``returns`` [N, 3] passed through, short of its hit."""

@@ -371,3 +371,14 @@ def test_lidar_consistency_is_perfect_on_the_truth_and_sees_what_is_missing() ->
     invented[95:105, 60:70, 4:8] = 0  # a car where the LiDAR looked through free space
     figures = lidar_consistency(invented, scene.lidar_points, origin)
     assert figures["recall"] == 100.0 and figures["violation"] > 0.0
+
+
+def test_near_returns_marks_the_voxels_the_lidar_touched_and_their_neighbours() -> None:
+    from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
+    from drivepi.model.metrics.consistency import near_returns
+
+    centre = np.asarray(RANGE_MIN) + VOXEL_SIZE * (np.array([120, 80, 5]) + 0.5)
+    points = np.array([[*centre, 10.0, 0.0], [500.0, 0.0, 0.0, 10.0, 0.0]])  # the second lies beyond the grid
+    near = near_returns(points)
+    assert near.sum() == 27 and near[119:122, 79:82, 4:7].all()
+    assert near_returns(np.zeros((0, 5))).sum() == 0
