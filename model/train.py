@@ -351,6 +351,11 @@ class PrefixCache:
         qa = [heads_caption(r, metadata["nearby"]) if r["task"] == "caption" else r for r in json.loads(metadata["qa"])]
         return qa, json.loads(metadata["steps"])
 
+    def tensor_names(self, index: int) -> set[str]:
+        """The names of the tensors a scene's file holds (its header alone is read)."""
+        with safe_open(str(self.path(index)), framework="pt") as handle:
+            return set(handle.keys())
+
     def load(self, index: int, device: torch.device) -> PrefixState:
         """A scene's prefix state (its records: :meth:`load_records`, read once per run, not every step)."""
         with safe_open(str(self.path(index)), framework="pt") as handle:
@@ -652,9 +657,9 @@ class Trainer:
             cache.build(self.model, config.seed + 1, count, config.loader_workers, processes)
         if "heads" in stages:
             cache.build_truth(config.seed + 1, config.heads_scenes, config.loader_workers, processes)
-        first = cache.load(0, self.model.device)
+        held = cache.tensor_names(0)
         for name, wanted in (("motion", self.model.config.motion_time_bins), ("returns", self.model.config.use_voxel_returns)):
-            if wanted and getattr(first, name) is None:
+            if wanted and name not in held:
                 raise ValueError(f"{cache.directory}: the prefix cache holds no {name} images, which this model's "
                                  "heads read; build it again in a new --out")
         scene_qa, scene_steps = zip(*(cache.load_records(index) for index in range(count)))

@@ -120,6 +120,9 @@ def test_the_prefix_cache_holds_what_encode_gives(prefix_cache, small_checkpoint
     for a, b in zip([*state.keys, *state.values, state.vision_hidden, state.bev], [*fresh.keys, *fresh.values,
                                                                                   fresh.vision_hidden, fresh.bev]):
         assert torch.equal(a, b)
+    names = prefix_cache.tensor_names(1)  # what a run checks before training reads it, from the header alone
+    assert {"keys.0", "values.0", "vision_hidden", "ego", "command"} <= names
+    assert all((name in names) == (getattr(state, name) is not None) for name in ("bev", "motion", "returns"))
     prefix_cache.build(model, seed=1, count=2, workers=0)  # already built: nothing is redone
     assert len(prefix_cache) == 2
 
