@@ -209,6 +209,35 @@ def scene_from_frame(frame: str | os.PathLike, ego: Ego | None = None) -> Scene:
     return Scene(merged, cameras, ego, None if timestamp is None else float(timestamp))
 
 
+def boxes_from_frame(frame: str | os.PathLike) -> tuple[np.ndarray, list[str]]:
+    """The annotated boxes of ``frame.json`` in the ego frame: float64 [M, 7] (x, y, z of the gravity centre,
+    length, width, height, yaw) and their class names; none when the frame carries no ``boxes``.
+
+    The frame gives them in the LIDAR_TOP frame with the length along the yaw (what the points inside them
+    confirm: that convention matches the boxes' ``num_lidar_pts``, the swapped one misses most).
+    """
+    path = Path(frame)
+    if path.is_dir():
+        path = path / "frame.json"
+    try:
+        spec = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise NuScenesError(str(path), f"is not valid JSON ({exc})") from exc
+    lidar_to_ego = _matrix(_field(_field(spec, "lidar", "frame"), "lidar_to_ego", "frame.lidar"),
+                           "frame.lidar.lidar_to_ego", (4, 4))
+    turn = math.atan2(lidar_to_ego[1, 0], lidar_to_ego[0, 0])
+    rows, names = [], []
+    for i, box in enumerate(spec.get("boxes") or []):
+        where = f"frame.boxes[{i}]"
+        centre = lidar_to_ego @ np.append(np.asarray(_field(box, "center", where), dtype=np.float64), 1.0)
+        size = np.asarray(_field(box, "size", where), dtype=np.float64)
+        if centre.shape != (4,) or size.shape != (3,):
+            raise NuScenesError(where, "center and size must hold 3 numbers each")
+        rows.append([*centre[:3], *size, _wrap(float(_field(box, "yaw", where)) + turn)])
+        names.append(str(_field(box, "label", where)))
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 7), names
+
+
 # ---------------------------------------------------------------------------------------------- dataroot
 
 

@@ -210,19 +210,27 @@ def run_dataset(args: argparse.Namespace) -> None:
 
 def run_frame_check(model, frame: str) -> None:
     """The label-free LiDAR consistency of the model's occupancy on a real frame (nuScenes frame.json layout)."""
-    from drivepi.clients.nuscenes import scene_from_frame
+    from drivepi.clients.nuscenes import boxes_from_frame, scene_from_frame
 
     from .metrics.consistency import lidar_consistency
+    from .metrics.objects import agent_check
 
     try:
         scene = scene_from_frame(frame)
+        boxes, names = boxes_from_frame(frame)
     except (OSError, ValueError) as error:
         raise SystemExit(f"--frame: {error}") from None
     if scene.lidar_points is None or not len(scene.lidar_points):
         raise SystemExit("--frame: the frame has no LiDAR points to check the occupancy against")
-    figures = lidar_consistency(model.predict([scene])[0].occupancy, scene.lidar_points)
+    labels = model.predict([scene])[0].occupancy
+    figures = lidar_consistency(labels, scene.lidar_points)
     print(f"{frame}: LiDAR recall {figures['recall']:.1f} % of {int(figures['returns'])} returns above 0.3 m; "
           f"violation {figures['violation']:.1f} % of {int(figures['occupied_voxels'])} predicted occupied voxels")
+    if len(boxes):
+        agents = agent_check(labels, boxes, names, scene.lidar_points)
+        print(f"annotated agents (≥ 5 returns, in the grid): {agents['found']:.1f} % of {int(agents['boxes'])} found, "
+              f"{agents['named']:.1f} % of those named right; {agents['phantoms']:.1f} % of the "
+              f"{int(agents['agents_drawn'])} agents the occupancy draws stand where no agent is annotated")
 
 
 def run_eval(args: argparse.Namespace) -> None:

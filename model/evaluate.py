@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from drivepi.clients.wire import NUM_WAYPOINTS, WAYPOINT_DT
+from drivepi.clients.wire import CLASSES, NUM_WAYPOINTS, WAYPOINT_DT
 
 from . import prompts
 from .drivepi import DrivePI, PrefixState
@@ -35,6 +35,7 @@ from .generation import SamplingParams
 from .grounding import RowFacts, head_answer_text, plan_action
 from .metrics import PlanningAccumulator, QAAccumulator, bev_obstacles_from_boxes
 from .metrics.consistency import lidar_consistency, near_returns
+from .metrics.objects import AGENT_COUNTS, agent_check, agent_percentages
 from .metrics.ray import RayIoUAccumulator
 from .metrics.voxel import VoxelIoUAccumulator
 from .preprocess import preprocess
@@ -86,6 +87,7 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
     rays, voxels, planning, qa = RayIoUAccumulator(), VoxelIoUAccumulator(), PlanningAccumulator(), QAAccumulator()
     by_manoeuvre = {"turn": PlanningAccumulator(), "straight": PlanningAccumulator()}
     consistency: list[dict[str, float]] = []
+    agent_counts: dict[str, float] = {}  # agent_check's counts, summed over the scenes
     status_by_returns: dict[bool, list[bool]] = {True: [], False: []}  # is a LiDAR return within a voxel?
     params = SamplingParams(max_new_tokens=config.max_new_tokens)
     for done, (seed, scene, truth) in enumerate(held_out_scenes(config), 1):
@@ -96,6 +98,9 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         rays.update(labels, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
         voxels.update(labels, truth.labels)
         consistency.append(lidar_consistency(labels, scene.lidar_points, tuple(truth.lidar_origins[0])))
+        agents = agent_check(labels, truth.boxes, [CLASSES[i] for i in truth.box_labels], scene.lidar_points)
+        for key in AGENT_COUNTS:
+            agent_counts[key] = agent_counts.get(key, 0.0) + agents[key]
         plan, obstacles = heads.trajectory[0, 0].float().cpu().numpy(), future_obstacles(truth)
         planning.update(plan, truth.trajectory, obstacles)
         by_manoeuvre["straight" if truth.command == "straight" else "turn"].update(plan, truth.trajectory, obstacles)
@@ -124,7 +129,8 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         "occupancy": {**{k: occupancy[k] for k in ("RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore",
                                                     "mIoU", "IoU_geo")},
                       **{k: v for k, v in occupancy.items() if k.startswith("AVE/")},
-                      **{f"lidar_{k}": float(np.mean([c[k] for c in consistency])) for k in ("recall", "violation")}},
+                      **{f"lidar_{k}": float(np.mean([c[k] for c in consistency])) for k in ("recall", "violation")},
+                      **{f"agents_{k}": v for k, v in agent_percentages(agent_counts).items()}},
         "planning": {**planning.compute(), **{f"{name}/{key}": value for name, accumulator in by_manoeuvre.items()
                                               if accumulator.num_samples for key, value in accumulator.compute().items()
                                               if key in ("L2_avg", "Collision_avg", "num_samples")}},
@@ -181,6 +187,10 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
         "",
         f"LiDAR consistency (label-free, as for real frames): recall {_cell(occ.get('lidar_recall'))} %, "
         f"violation {_cell(occ.get('lidar_violation'))} %",
+        "",
+        f"Agents against the boxes (as for the real frame): {_cell(occ.get('agents_found'))} % of the boxes with ≥ 5 "
+        f"returns found, {_cell(occ.get('agents_named'))} % of those named right; {_cell(occ.get('agents_phantoms'))} % "
+        "of the drawn agents stand where no box is",
         "",
         "mAVE by class (m/s): " + "; ".join(f"{key.removeprefix('AVE/')} {_cell(value, 2)}"
                                            for key, value in occ.items() if key.startswith("AVE/")),

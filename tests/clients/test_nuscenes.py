@@ -20,11 +20,13 @@ from support import NUSCENES_SAMPLE
 from drivepi.clients.nuscenes import (
     NuScenesError,
     NuScenesTables,
+    boxes_from_frame,
     load_points,
     scene_from_dataroot,
     scene_from_frame,
 )
 from drivepi.clients.wire import CAMERA_NAMES, decode_scene, encode_scene
+from drivepi.model.metrics.objects import in_boxes
 from drivepi.service.cli import main as cli_main
 
 SAMPLE = NUSCENES_SAMPLE
@@ -57,26 +59,12 @@ def ground_height(points: np.ndarray) -> float:
     return float(edges[counts.argmax()] + 0.05)
 
 
-def boxes_in_ego(frame: dict) -> list[dict]:
-    """The annotated boxes moved from the LIDAR_TOP frame to the ego frame with the frame's calibration."""
-    lidar_to_ego = np.asarray(frame["lidar"]["lidar_to_ego"])
-    yaw = math.atan2(lidar_to_ego[1, 0], lidar_to_ego[0, 0])
-    return [{**box, "center": lidar_to_ego[:3, :3] @ box["center"] + lidar_to_ego[:3, 3], "yaw": box["yaw"] + yaw}
-            for box in frame["boxes"]]
-
-
-def points_in_box(points: np.ndarray, box: dict) -> int:
-    offset = points[:, :3] - box["center"]  # (P, 3)
-    cos, sin = math.cos(box["yaw"]), math.sin(box["yaw"])
-    along, across = cos * offset[:, 0] + sin * offset[:, 1], -sin * offset[:, 0] + cos * offset[:, 1]
-    length, width, height = box["size"]
-    inside = (np.abs(along) <= length / 2) & (np.abs(across) <= width / 2) & (np.abs(offset[:, 2]) <= height / 2)
-    return int(inside.sum())
-
-
-def box_agreement(points: np.ndarray, boxes: list[dict]) -> float:
-    """The share of boxes with ≥ 5 annotated points whose point count matches nuScenes' (±20%, ±2)."""
-    counted = [(points_in_box(points, box), box["num_lidar_pts"]) for box in boxes if box["num_lidar_pts"] >= 5]
+def box_agreement(points: np.ndarray, frame: dict) -> float:
+    """The share of the frame's boxes with ≥ 5 annotated points whose count of ``points`` (ego frame) inside
+    the box, as ``boxes_from_frame`` moves it into the ego frame, matches nuScenes' (±20%, ±2)."""
+    boxes, _ = boxes_from_frame(SAMPLE / "frame.json")
+    counted = [(int(inside.sum()), box["num_lidar_pts"]) for inside, box in
+               zip(in_boxes(points[:, :3].astype(np.float64), boxes), frame["boxes"]) if box["num_lidar_pts"] >= 5]
     return float(np.mean([abs(got - want) <= max(2, 0.2 * want) for got, want in counted]))
 
 
@@ -96,13 +84,14 @@ def test_frame_points_are_in_the_ego_frame(scene, frame):
 
 
 def test_frame_boxes_hold_their_points(scene, frame):
-    boxes = boxes_in_ego(frame)
-    assert box_agreement(scene.lidar_points, boxes) >= 0.9
+    boxes, names = boxes_from_frame(SAMPLE)
+    assert boxes.shape == (len(frame["boxes"]), 7) and names == [box["label"] for box in frame["boxes"]]
+    assert box_agreement(scene.lidar_points, frame) >= 0.9
     # The same check fails for the classic mistakes: no transform, the rotation transposed.
     raw = load_points(SAMPLE / frame["lidar"]["file"])
     lidar_to_ego = np.asarray(frame["lidar"]["lidar_to_ego"])
     transposed = raw[:, :3] @ lidar_to_ego[:3, :3] + lidar_to_ego[:3, 3]
-    assert box_agreement(raw, boxes) < 0.3 and box_agreement(transposed, boxes) < 0.3
+    assert box_agreement(raw, frame) < 0.3 and box_agreement(transposed, frame) < 0.3
 
 
 def test_frame_cameras_and_wire_round_trip(scene, frame):
@@ -251,7 +240,7 @@ def test_dataroot_sweeps_move_with_their_ego_pose(driving, scene, frame):
         np.testing.assert_allclose(merged[np.isclose(lags, k * SWEEP_DT), :3], want, atol=2e-3)
     assert np.median(np.linalg.norm(want - keyframe[:, :3], axis=1)) > 0.5  # 0.8 m travelled: the check has teeth
     # Annotated boxes still hold the keyframe's points (the keyframe is where they were labelled).
-    assert box_agreement(merged[lags == 0], boxes_in_ego(frame)) >= 0.9
+    assert box_agreement(merged[lags == 0], frame) >= 0.9
 
 
 def test_dataroot_cameras_are_motion_compensated(driving, frame):

@@ -373,6 +373,44 @@ def test_lidar_consistency_is_perfect_on_the_truth_and_sees_what_is_missing() ->
     assert figures["recall"] == 100.0 and figures["violation"] > 0.0
 
 
+def test_agent_check_is_perfect_on_the_truth_and_sees_phantoms_and_misses() -> None:
+    from drivepi.clients.wire import CLASSES
+    from drivepi.model.metrics.objects import agent_check
+    from drivepi.model.world import generate_scene
+
+    scene, truth = generate_scene(5)
+    names = [CLASSES[label] for label in truth.box_labels]
+    exact = agent_check(truth.labels, truth.boxes, names, scene.lidar_points)
+    assert (exact["found"], exact["named"], exact["phantoms"]) == (100.0, 100.0, 0.0) and exact["boxes"] >= 10
+    # A car drawn where no agent stands is a phantom; the nearest checked agent's voxels made free is a miss.
+    planted = truth.labels.copy()
+    free_cells = [(i, j) for i in range(20, 180, 8) for j in range(20, 180, 8)
+                  if not in_any_box(truth.boxes, i, j)]
+    i, j = free_cells[len(free_cells) // 2]
+    planted[i : i + 4, j : j + 2, 3:6] = CLASSES.index("car")
+    assert agent_check(planted, truth.boxes, names, scene.lidar_points)["phantom_agents"] == 1
+    nearest = int(np.argmin(np.linalg.norm(truth.boxes[:, :2], axis=1)))
+    erased = truth.labels.copy()
+    erased[truth.labels == truth.labels[tuple(voxel_of(truth.boxes[nearest, :3]))]] = FREE_LABEL
+    missed = agent_check(erased, truth.boxes, names, scene.lidar_points)
+    assert missed["found_boxes"] < exact["found_boxes"]
+    renamed = np.where(truth.labels == CLASSES.index("car"), CLASSES.index("truck"), truth.labels)
+    assert agent_check(renamed, truth.boxes, names, scene.lidar_points)["named"] < 100.0
+
+
+def in_any_box(boxes: np.ndarray, i: int, j: int, margin: float = 3.0) -> bool:
+    from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
+
+    x, y = RANGE_MIN[0] + VOXEL_SIZE * (i + 2), RANGE_MIN[1] + VOXEL_SIZE * (j + 1)
+    return bool((np.hypot(boxes[:, 0] - x, boxes[:, 1] - y) < np.hypot(boxes[:, 3], boxes[:, 4]) / 2 + margin).any())
+
+
+def voxel_of(point: np.ndarray) -> np.ndarray:
+    from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
+
+    return np.floor((point - np.asarray(RANGE_MIN)) / VOXEL_SIZE).astype(int)
+
+
 def test_near_returns_marks_the_voxels_the_lidar_touched_and_their_neighbours() -> None:
     from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
     from drivepi.model.metrics.consistency import near_returns

@@ -210,6 +210,7 @@ def test_evaluation_reports_the_three_tables(small_checkpoint):
     assert {"RayIoU", "RayIoU@1", "RayIoU@2", "RayIoU@4", "mAVE", "OccScore", "mIoU", "AVE/car", "AVE/pedestrian"} \
         <= set(report["occupancy"])
     assert 0.0 <= report["occupancy"]["RayIoU"] <= 100.0
+    assert 0.0 <= report["occupancy"]["agents_found"] <= 100.0 and "agents_phantoms" in report["occupancy"]
     assert {"L2@1s", "L2@2s", "L2@3s", "L2_avg", "Collision_avg"} <= set(report["planning"])
     text = report["text"]
     assert text["num/status"] == 2 and text["num/action"] == 1
