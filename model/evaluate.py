@@ -63,6 +63,9 @@ class EvalConfig:
     text: bool = True  # answer the QA questions (the slow part)
 
 
+STATUS_KINDS = ("free", "occupied_near_returns", "occupied_beyond_returns")
+
+
 def future_obstacles(truth: GroundTruth) -> np.ndarray:
     """bool [6, 200, 200]: the agents' boxes at each waypoint time, moved at their constant velocity."""
     boxes = truth.boxes.astype(np.float64)
@@ -88,7 +91,9 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
     by_manoeuvre = {"turn": PlanningAccumulator(), "straight": PlanningAccumulator()}
     consistency: list[dict[str, float]] = []
     agent_counts: dict[str, float] = {}  # agent_check's counts, summed over the scenes
-    status_by_returns: dict[bool, list[bool]] = {True: [], False: []}  # is a LiDAR return within a voxel?
+    # Status answers right or wrong by the asked voxel: free, or occupied with a LiDAR return within a voxel
+    # of it or without (an object's far side or inside).
+    status_by_kind: dict[str, list[bool]] = {kind: [] for kind in STATUS_KINDS}
     params = SamplingParams(max_new_tokens=config.max_new_tokens)
     for done, (seed, scene, truth) in enumerate(held_out_scenes(config), 1):
         prefix = model.encode(preprocess([scene], model.config))
@@ -116,8 +121,9 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
                 qa.update(record["task"], answer, reference, head)
                 if record["task"] == "status":
                     (position,) = prompts.parse_positions(record["question"])
-                    status_by_returns[bool(near[position])].append(
-                        prompts.parse_status(answer) == prompts.parse_status(record["answer"]))
+                    occupied = prompts.parse_status(record["answer"])
+                    kind = ("occupied_near_returns" if near[position] else "occupied_beyond_returns") if occupied else "free"
+                    status_by_kind[kind].append(prompts.parse_status(answer) == occupied)
                 if record["task"] in SHORT_ANSWER_TASKS:
                     qa.update("exact", answer, record["answer"])
         if progress:
@@ -138,11 +144,11 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         "scenes": {"num_scenes": float(config.num_scenes), "seed": float(config.seed)},
     }
     if config.text:
-        asked = sum(len(answers) for answers in status_by_returns.values())
+        asked = sum(len(answers) for answers in status_by_kind.values())
         report["text"] = {**qa.compute(), **{
-            f"status/{name}_accuracy": float(np.mean(status_by_returns[near]) * 100) if status_by_returns[near] else math.nan
-            for near, name in ((True, "near_returns"), (False, "beyond_returns"))},
-            "status/near_returns_share": float(len(status_by_returns[True]) / asked * 100) if asked else math.nan}
+            key: value for kind, answers in status_by_kind.items() for key, value in (
+                (f"status/{kind}_accuracy", float(np.mean(answers) * 100) if answers else math.nan),
+                (f"status/{kind}_share", len(answers) / asked * 100 if asked else math.nan))}}
     return report
 
 
@@ -218,10 +224,11 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
             f"Captions: {_cell(text.get('caption/parsed'))} % parse back to facts; "
             f"{_cell(text.get('caption/facts'))} % of the facts they state are true",
             "",
-            f"Status accuracy where a LiDAR return lies within a voxel of the asked one: "
-            f"{_cell(text.get('status/near_returns_accuracy'))} % ({_cell(text.get('status/near_returns_share'))} % "
-            f"of the questions); elsewhere (an object's far side or inside, or nothing): "
-            f"{_cell(text.get('status/beyond_returns_accuracy'))} %",
+            "Status accuracy by the asked voxel: " + "; ".join(
+                f"{label} {_cell(text.get(f'status/{kind}_accuracy'))} % ({_cell(text.get(f'status/{kind}_share'))} % "
+                "of the questions)" for kind, label in zip(STATUS_KINDS, (
+                    "free", "occupied with a LiDAR return within a voxel", "occupied beyond the returns (an object's "
+                    "far side or inside)"))),
             "",
             "Action accuracy by true action (straight / left / right / stop): "
             + " / ".join(_cell(text.get(f"action/{name}")) for name in prompts.ACTION_NAMES),

@@ -216,12 +216,12 @@ def test_evaluation_reports_the_three_tables(small_checkpoint):
     assert text["num/status"] == 2 and text["num/action"] == 1
     for task in ("status", "class", "action", "trajectory", "flow"):
         assert f"agreement/{task}" in text
-    # Status split by whether the LiDAR returned near the asked voxel: the two shares make up the questions.
-    assert 0.0 <= text["status/near_returns_share"] <= 100.0
-    assert "status/near_returns_accuracy" in text and "status/beyond_returns_accuracy" in text
+    # Status split by the asked voxel (free; occupied near the LiDAR's returns or beyond them): all the questions.
+    shares = [text[f"status/{kind}_share"] for kind in ("free", "occupied_near_returns", "occupied_beyond_returns")]
+    assert sum(shares) == pytest.approx(100.0) and "status/occupied_beyond_returns_accuracy" in text
     tables = format_tables(report)
     assert tables.count("\n|---:") == 4 and "RayIoU@2" in tables and "action acc." in tables and "agreement" in tables
-    assert "mAVE by class (m/s): car " in tables and "Status accuracy where a LiDAR return lies within" in tables
+    assert "mAVE by class (m/s): car " in tables and "Status accuracy by the asked voxel: free" in tables
 
 
 def test_eval_command_writes_json(tmp_path, small_checkpoint):
