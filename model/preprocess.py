@@ -15,6 +15,7 @@ import torch
 from drivepi.clients.wire import COMMANDS, RANGE_MIN, VOXEL_SIZE, Scene, WireError
 
 from .config import DrivePIConfig
+from .world.ego import EGO_CENTER_AHEAD, EGO_SIZE
 
 NO_COMMAND = len(COMMANDS)  # command index when the scene gives none
 EGO_FEATURES = 5  # vx, vy, ax, ay, yaw_rate
@@ -108,6 +109,21 @@ def _crop_points(points: np.ndarray, grid_extent: float) -> np.ndarray:
     return points[keep]
 
 
+EGO_BODY_MIN_Z = 0.3  # m: above this, a return on the ego car's footprint is the car itself
+
+
+def _drop_ego_returns(points: np.ndarray) -> np.ndarray:
+    """Drop returns on the ego car's own body and the sensor's housing (on its footprint, above the road).
+
+    A real LIDAR_TOP sweep holds thousands (the nuScenes sample: 8,526 of 34,688 points, within a metre of
+    the sensor), the world's none; left in, they are a dense blob the model reads as a car around itself.
+    """
+    half_length, half_width = EGO_SIZE[0] / 2, EGO_SIZE[1] / 2
+    on_body = ((np.abs(points[:, 0] - EGO_CENTER_AHEAD) <= half_length) & (np.abs(points[:, 1]) <= half_width)
+               & (points[:, 2] > EGO_BODY_MIN_Z))
+    return points[~on_body]
+
+
 def preprocess(scenes: list[Scene], config: DrivePIConfig) -> SceneBatch:
     """Scenes → a SceneBatch on the CPU; raises WireError naming the camera whose image is bad."""
     height, width = config.image_size
@@ -124,7 +140,7 @@ def preprocess(scenes: list[Scene], config: DrivePIConfig) -> SceneBatch:
     points, point_batch = [], []
     for b, scene in enumerate(scenes):
         if scene.lidar_points is not None and len(scene.lidar_points):
-            kept = _crop_points(np.asarray(scene.lidar_points, dtype=np.float32), grid_extent)
+            kept = _drop_ego_returns(_crop_points(np.asarray(scene.lidar_points, dtype=np.float32), grid_extent))
             points.append(kept)
             point_batch.append(np.full(len(kept), b, dtype=np.int64))
         for m, camera in enumerate(scene.cameras):

@@ -210,6 +210,25 @@ def test_collated_batches_equal_one_preprocess(model, scenes, scene_factory):
     assert max_diff(model.encode(collated).vision_hidden, model.encode(together).vision_hidden) <= TOL
 
 
+def test_returns_on_the_ego_car_itself_are_dropped_and_the_world_has_none(model):
+    from support import NUSCENES_SAMPLE
+
+    from drivepi.clients.nuscenes import scene_from_frame
+    from drivepi.model.world import generate_scene
+
+    real = scene_from_frame(NUSCENES_SAMPLE)
+    points = preprocess([real], model.config).points
+    near_sensor = np.linalg.norm(real.lidar_points[:, :3] - [0.94, 0.0, 1.84], axis=1) < 1.0  # its LIDAR_TOP
+    assert near_sensor.sum() > 8000 and len(points) < len(real.lidar_points) - 8000  # the housing's returns
+    assert not (np.linalg.norm(points[:, :3].numpy() - [0.94, 0.0, 1.84], axis=1) < 1.0).any()
+    assert (points[:, 2] < 0.3).any()  # the road in front of the car stays
+    world, _ = generate_scene(3)
+    kept = preprocess([world], model.config).points
+    x, y, z = world.lidar_points[:, 0], world.lidar_points[:, 1], world.lidar_points[:, 2]
+    over_grid = (x >= -40) & (x < 40) & (y >= -40) & (y < 40) & (z >= -2.0) & (z < 6.4)  # 80 m, a metre of margin
+    assert len(kept) == int(over_grid.sum())  # the crop alone: nothing of a world scene is on the ego's body
+
+
 def test_bad_image_bytes_name_the_camera(model, scene_factory):
     scene = scene_factory(12, cameras=2)
     good = scene.cameras[1]
