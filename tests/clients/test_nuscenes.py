@@ -117,6 +117,16 @@ def test_frame_errors_name_the_field(tmp_path, frame):
         scene_from_frame(tmp_path)
 
 
+def test_frame_boxes_are_optional_and_checked(tmp_path, frame):
+    (tmp_path / "frame.json").write_text(json.dumps({k: v for k, v in frame.items() if k != "boxes"}))
+    boxes, names = boxes_from_frame(tmp_path)
+    assert boxes.shape == (0, 7) and names == []
+    (tmp_path / "frame.json").write_text(json.dumps({**frame, "boxes": [{**frame["boxes"][0], "size": [1.0, 2.0]}]}))
+    with pytest.raises(NuScenesError, match="3 numbers") as error:
+        boxes_from_frame(tmp_path)
+    assert error.value.field == "frame.boxes[0]"
+
+
 # ------------------------------------------------------------------------------------------ a fake dataroot
 
 
