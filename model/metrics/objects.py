@@ -12,7 +12,7 @@ predicted occupancy finds and names, and which agents it draws where none is ann
 Example::
 
     boxes, names = boxes_from_frame("frame.json")
-    agent_check(labels, boxes, names, scene.lidar_points)   # {"found": 71.4, "named": 40.0, "phantoms": 12.5, ...}
+    agent_check(labels, boxes, names, scene.lidar_points)   # the sample frame: {"found": 83.3, "named": 20.0, "phantoms": 76.5, ...}
 """
 
 from __future__ import annotations
@@ -62,9 +62,9 @@ def agent_check(labels: np.ndarray, boxes: np.ndarray, names: Sequence[str], poi
         near = occupied[np.abs(_centres(occupied[:, :2]) - box[:2]).max(axis=1) <= np.hypot(box[3], box[4]) / 2 + VOXEL_SIZE]
         inside = near[in_boxes(_centres(near), box[None], VOXEL_SIZE / 2)[0]] if len(near) else near
         found.append(len(inside) > 0)
-        classes = labels[tuple(inside.T)] if len(inside) else np.zeros(0, dtype=labels.dtype)
-        classes = classes[classes < len(MOVABLE_CLASSES)]
         if len(inside):
+            classes = labels[tuple(inside.T)]
+            classes = classes[classes < len(MOVABLE_CLASSES)]
             named.append(bool(len(classes)) and MOVABLE_CLASSES[int(np.bincount(classes).argmax())] == name)
     groups, count = ndimage.label((labels < len(MOVABLE_CLASSES)).any(axis=2), structure=np.ones((3, 3)))
     phantoms, drawn = 0, 0
