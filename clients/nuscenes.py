@@ -180,18 +180,23 @@ def _matrix(value: Any, where: str, shape: tuple[int, int]) -> np.ndarray:
     return matrix
 
 
+def _read_frame(frame: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
+    """``frame.json`` (or the folder holding it): its path and its parsed contents."""
+    path = Path(frame)
+    if path.is_dir():
+        path = path / "frame.json"
+    try:
+        return path, json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise NuScenesError(str(path), f"is not valid JSON ({exc})") from exc
+
+
 def scene_from_frame(frame: str | os.PathLike, ego: Ego | None = None) -> Scene:
     """A Scene from ``frame.json`` (or the folder holding it) and the files it names.
 
     The frame holds one sweep and one ego pose, so the time lag is 0 and ``ego`` is whatever is passed.
     """
-    path = Path(frame)
-    if path.is_dir():
-        path = path / "frame.json"
-    try:
-        spec = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise NuScenesError(str(path), f"is not valid JSON ({exc})") from exc
+    path, spec = _read_frame(frame)
     folder = path.parent
     lidar = _field(spec, "lidar", "frame")
     lidar_to_ego = _matrix(_field(lidar, "lidar_to_ego", "frame.lidar"), "frame.lidar.lidar_to_ego", (4, 4))
@@ -216,13 +221,7 @@ def boxes_from_frame(frame: str | os.PathLike) -> tuple[np.ndarray, list[str]]:
     The frame gives them in the LIDAR_TOP frame with the length along the yaw (what the points inside them
     confirm: that convention matches the boxes' ``num_lidar_pts``, the swapped one misses most).
     """
-    path = Path(frame)
-    if path.is_dir():
-        path = path / "frame.json"
-    try:
-        spec = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise NuScenesError(str(path), f"is not valid JSON ({exc})") from exc
+    _, spec = _read_frame(frame)
     lidar_to_ego = _matrix(_field(_field(spec, "lidar", "frame"), "lidar_to_ego", "frame.lidar"),
                            "frame.lidar.lidar_to_ego", (4, 4))
     turn = math.atan2(lidar_to_ego[1, 0], lidar_to_ego[0, 0])

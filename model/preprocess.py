@@ -15,7 +15,7 @@ import torch
 from drivepi.clients.wire import COMMANDS, RANGE_MIN, VOXEL_SIZE, Scene, WireError
 
 from .config import DrivePIConfig
-from .world.ego import EGO_CENTER_AHEAD, EGO_SIZE
+from .world.ego import on_ego_footprint
 
 NO_COMMAND = len(COMMANDS)  # command index when the scene gives none
 EGO_FEATURES = 5  # vx, vy, ax, ay, yaw_rate
@@ -118,10 +118,7 @@ def _drop_ego_returns(points: np.ndarray) -> np.ndarray:
     A real LIDAR_TOP sweep holds thousands (the nuScenes sample: 8,526 of 34,688 points, within a metre of
     the sensor), the world's none; left in, they are a dense blob the model reads as a car around itself.
     """
-    half_length, half_width = EGO_SIZE[0] / 2, EGO_SIZE[1] / 2
-    on_body = ((np.abs(points[:, 0] - EGO_CENTER_AHEAD) <= half_length) & (np.abs(points[:, 1]) <= half_width)
-               & (points[:, 2] > EGO_BODY_MIN_Z))
-    return points[~on_body]
+    return points[~(on_ego_footprint(points) & (points[:, 2] > EGO_BODY_MIN_Z))]
 
 
 def preprocess(scenes: list[Scene], config: DrivePIConfig) -> SceneBatch:

@@ -18,14 +18,14 @@ from scipy import ndimage
 from drivepi.clients.wire import FREE_LABEL, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE
 
 from ..world.config import LidarConfig
-from ..world.ego import EGO_CENTER_AHEAD, EGO_SIZE
+from ..world.ego import on_ego_footprint
 
 LIDAR_ORIGIN = LidarConfig().origin  # nuScenes' LIDAR_TOP in the ego frame, as the world mounts it
 RAY_STEP = VOXEL_SIZE / 2  # m between the samples a ray marks as seen free
 HIT_MARGIN = VOXEL_SIZE  # m before a return that a ray does not call free (the surface it hit)
 
 
-def _voxels(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def voxel_index(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Grid indices [N, 3] of points [N, 3] and which of them fall inside the grid."""
     index = np.floor((points - np.asarray(RANGE_MIN)) / VOXEL_SIZE).astype(np.int64)
     inside = ((index >= 0) & (index < np.asarray(GRID_SHAPE))).all(axis=1)
@@ -35,7 +35,7 @@ def _voxels(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def near_returns(points: np.ndarray) -> np.ndarray:
     """bool [X, Y, Z]: voxels that hold a LiDAR return of ``points`` [P, ≥3] (any sweep) or touch one that does
     (3×3×3). What the LiDAR says nothing about lies outside: the far side and inside of an object."""
-    index, inside = _voxels(np.asarray(points, dtype=np.float64)[:, :3])
+    index, inside = voxel_index(np.asarray(points, dtype=np.float64)[:, :3])
     hit = np.zeros(GRID_SHAPE, dtype=bool)
     hit[tuple(index[inside].T)] = True
     return ndimage.maximum_filter(hit, size=3, mode="constant", cval=False)
@@ -54,9 +54,9 @@ def seen_free(returns: np.ndarray, origin: tuple[float, float, float] = LIDAR_OR
         keep = distance[None] < (lengths - HIT_MARGIN)[:, None]  # (N, S): samples before the surface
         directions = (ends - origin_array) / np.maximum(lengths, 1e-6)[:, None]
         samples = origin_array + directions[:, None] * distance[None, :, None]  # (N, S, 3)
-        index, inside = _voxels(samples[keep])
+        index, inside = voxel_index(samples[keep])
         free[tuple(index[inside].T)] = True
-    hit, inside = _voxels(returns)
+    hit, inside = voxel_index(returns)
     free[tuple(hit[inside].T)] = False  # a voxel holding a return is not free, whatever passed through it
     return free
 
@@ -65,12 +65,10 @@ def lidar_consistency(labels: np.ndarray, points: np.ndarray, origin: tuple[floa
                       min_height: float = 0.3) -> dict[str, float]:
     """Recall and violation (%) of predicted ``labels`` [X, Y, Z] against LiDAR ``points`` [P, 5] (ego frame)."""
     newest = points[points[:, 4] <= points[:, 4].min() + 1e-6, :3] if len(points) else np.zeros((0, 3))
-    half_length, half_width = EGO_SIZE[0] / 2, EGO_SIZE[1] / 2
-    on_ego = (np.abs(newest[:, 0] - EGO_CENTER_AHEAD) <= half_length) & (np.abs(newest[:, 1]) <= half_width)
-    returns = newest[~on_ego]
+    returns = newest[~on_ego_footprint(newest)]
     occupied = labels != FREE_LABEL
     near_occupied = ndimage.maximum_filter(occupied, size=3, mode="constant", cval=False)
-    index, inside = _voxels(returns)
+    index, inside = voxel_index(returns)
     above = inside & (returns[:, 2] > min_height)
     recall = float(near_occupied[tuple(index[above].T)].mean()) * 100 if above.any() else float("nan")
     # Outside the grid counts as not seen: a voxel at the edge is never all-free on that side.

@@ -24,6 +24,8 @@ from scipy import ndimage
 
 from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, MOVABLE_CLASSES, RANGE_MIN, VOXEL_SIZE
 
+from .consistency import voxel_index
+
 PHANTOM_MARGIN = 1.0  # m around a box within which a predicted agent counts as that box's
 MIN_GROUP_CELLS = 3  # as describe_occupancy: smaller groups are not stated as agents
 AGENT_COUNTS = ("boxes", "found_boxes", "named_boxes", "agents_drawn", "phantom_agents")  # what adds up over scenes
@@ -53,8 +55,7 @@ def agent_check(labels: np.ndarray, boxes: np.ndarray, names: Sequence[str], poi
     boxes, names = np.asarray(boxes, dtype=np.float64)[agents, :7], [n for n, a in zip(names, agents) if a]
     newest = points[points[:, 4] <= points[:, 4].min() + 1e-6, :3] if len(points) else np.zeros((0, 3))
     returns = in_boxes(newest, boxes).sum(axis=1) if len(boxes) else np.zeros(0, dtype=int)
-    centre_index = np.floor((boxes[:, :3] - np.asarray(RANGE_MIN)) / VOXEL_SIZE)
-    in_grid = ((centre_index >= 0) & (centre_index < np.asarray(GRID_SHAPE))).all(axis=1)
+    _, in_grid = voxel_index(boxes[:, :3])
     occupied = np.argwhere(~np.isin(labels, [*GROUND_LABELS, FREE_LABEL]))
     found, named = [], []
     checked = np.flatnonzero((returns >= min_returns) & in_grid)
