@@ -39,8 +39,8 @@ class AnswerStream:
         return self.stream.result
 
     @property
-    def sequence(self):
-        return self.stream.sequence
+    def queue_s(self) -> float | None:
+        return self.stream.queue_s
 
     def cancel(self) -> None:
         self.stream.cancel()
@@ -95,10 +95,9 @@ async def collect_answer(stream: AnswerStream, request: Request, deadline: float
         gone.cancel()
         collecting.cancel()
         stream.cancel()  # no-op once finished; frees the decode slot if the client went away or time ran out
-    sequence = stream.sequence
     request.state.inference_s = time.perf_counter() - started
-    if sequence is not None and sequence.started is not None:
-        request.state.queue_s = sequence.started - sequence.submitted
+    if stream.queue_s is not None:
+        request.state.queue_s = stream.queue_s
     return result
 
 

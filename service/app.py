@@ -125,7 +125,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
             if settings.warmup:
                 await runtime.warm_up()
             runtime.phase = READY
-            log.info("ready: DrivePI %s on %s", runtime.model.config.preset, runtime.model.device)
+            log.info("ready: DrivePI %s on %s", runtime.card["preset"], runtime.card["device"])
         except Exception:
             runtime.phase = FAILED  # /livez turns 503, so an orchestrator restarts the process
             log.exception("model failed to load")
@@ -163,7 +163,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     async def models(runtime: RuntimeDep) -> dict:
         """The model card in OpenAI's list shape: id, object, created, owned_by, then preset, sizes, classes,
         grid, dtype, device, trained or not."""
-        if runtime.model is None:  # no card to show while loading, or after a failed load
+        if runtime.card is None:  # no card to show while loading, or after a failed load
             raise ApiError(503, "not_ready", f"the server is {runtime.phase}; retry shortly", {"Retry-After": "2"})
         return {"object": "list", "data": [openai.model_entry(runtime)]}
 

@@ -10,10 +10,11 @@ from dataclasses import dataclass, field
 
 import torch
 
+from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE
 from drivepi.model.checkpoint import load_default, load_model
 from drivepi.model.drivepi import DrivePI
 
-from .engine import Engine, EngineConfig
+from .engine import Engine, EngineClient, EngineConfig
 from .metrics import ServiceMetrics
 from .settings import Settings
 
@@ -33,12 +34,54 @@ def resolve_device(settings: Settings) -> tuple[str, torch.dtype]:
     return device, dtype
 
 
+def load_served_model(settings: Settings) -> DrivePI:
+    device, dtype = resolve_device(settings)
+    return load_model(settings.model, device, dtype) if settings.model else load_default(device, dtype)
+
+
+def engine_config(settings: Settings) -> EngineConfig:
+    s = settings
+    return EngineConfig(max_batch_size=s.max_batch_size, max_batch_wait_ms=s.max_batch_wait_ms, max_running=s.max_running,
+                        max_queue=s.max_queue, step_token_budget=s.step_token_budget, cache_bytes=s.scene_cache_bytes,
+                        stall_timeout_s=s.stall_timeout_s)
+
+
+def engine_client(settings: Settings, observer: ServiceMetrics | None = None) -> EngineClient:
+    """An engine core process for these settings (not started). It gets them all but the secrets: it serves no
+    HTTP, and it loads the model itself."""
+    core_args = ["--settings", settings.model_dump_json(exclude={"api_key", "cors_origins"})]
+    return EngineClient(core_args, observer=observer, stall_timeout_s=settings.stall_timeout_s)
+
+
+def model_card(model: DrivePI) -> dict:
+    """What ``/v1/models`` says about the served model."""
+    config = model.config
+    text = config.text_config
+    return {
+        "id": f"drivepi-{config.preset}",
+        "preset": config.preset,
+        "trained": bool(config.trained),
+        "device": str(model.device),
+        "dtype": str(model.dtype).removeprefix("torch."),
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "llm": {"hidden_size": text.hidden_size, "layers": text.num_hidden_layers, "heads": text.num_attention_heads,
+                "kv_heads": text.num_key_value_heads, "vocab_size": text.vocab_size},
+        "vision_tokens": config.num_vision_tokens,
+        "prefix_tokens": int(model.layout.prefix_ids.numel()),
+        "grid": {"shape": list(GRID_SHAPE), "voxel_size": VOXEL_SIZE, "range_min": list(RANGE_MIN), "frame": "ego"},
+        "classes": list(CLASSES),
+        "free_label": FREE_LABEL,
+        "trajectory": {"waypoints": 6, "dt": 0.5},
+    }
+
+
 @dataclass
 class Runtime:
     settings: Settings
     metrics: ServiceMetrics = field(default_factory=ServiceMetrics)
-    model: DrivePI | None = None
-    engine: Engine | None = None
+    model: DrivePI | None = None  # in this process only when the engine is (engine_process off)
+    engine: Engine | EngineClient | None = None
+    core_card: dict | None = None  # the model card the engine core process sent
     phase: str = LOADING
     inflight: int = 0
     registering: dict[str, asyncio.Future] = field(default_factory=dict)  # scene id → its decode, while running
@@ -46,26 +89,29 @@ class Runtime:
     started: float = field(default_factory=time.time)
 
     @property
+    def card(self) -> dict | None:
+        """The served model's card, once it has loaded (here or in the engine core process)."""
+        return model_card(self.model) if self.model is not None else self.core_card
+
+    @property
     def is_ready(self) -> bool:
         return self.phase == READY and self.engine is not None and self.engine.is_alive and not self.engine.stalled_for
 
     def load(self) -> None:
-        """Load the model and start the engine (blocking: run it in a thread)."""
-        device, dtype = resolve_device(self.settings)
-        model = load_model(self.settings.model, device, dtype) if self.settings.model else load_default(device, dtype)
-        self.model = model
-        config = model.config
-        self.metrics.model_info.info({
-            "preset": str(config.preset), "trained": str(bool(config.trained)).lower(),
-            "device": device, "dtype": str(dtype).removeprefix("torch."),
-        })
+        """Load the model and start the engine, in this process or in one of its own (blocking: run it in a thread)."""
         s = self.settings
-        self.engine = Engine(model, EngineConfig(
-            max_batch_size=s.max_batch_size, max_batch_wait_ms=s.max_batch_wait_ms, max_running=s.max_running,
-            max_queue=s.max_queue, step_token_budget=s.step_token_budget, cache_bytes=s.scene_cache_bytes,
-            stall_timeout_s=s.stall_timeout_s,
-        ), observer=self.metrics)
-        self.engine.start()
+        if s.engine_process:
+            self.engine = engine_client(s, self.metrics)
+            self.engine.start()
+            self.core_card = self.engine.card
+        else:
+            self.model = load_served_model(s)
+            self.engine = Engine(self.model, engine_config(s), observer=self.metrics)
+            self.engine.start()
+        card = self.card
+        assert card is not None
+        self.metrics.model_info.info({"preset": str(card["preset"]), "trained": str(card["trained"]).lower(),
+                                      "device": card["device"], "dtype": card["dtype"]})
 
     async def warm_up(self) -> None:
         """One generated scene through every stage, so the first user does not pay for lazy init."""
@@ -78,7 +124,7 @@ class Runtime:
         await self.engine.occupancy(warm_id)
         await self.engine.trajectory(warm_id)
         await self.engine.answer(warm_id, "What is the safe action of the ego car?")
-        self.engine.cache.delete(warm_id)
+        await self.engine.delete_scene(warm_id)
 
     async def drain(self) -> None:
         """Stop taking requests (readiness 503), let in-flight ones finish within the grace period, then the engine."""

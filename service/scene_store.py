@@ -26,12 +26,12 @@ def scene_status(engine: Engine, sid: str) -> dict:
     entry = engine.entry(sid)
     return {
         "scene_id": sid,
-        "status": "ready" if entry.prefix is not None else "pending",
+        "status": "ready" if entry.prefix_tokens is not None else "pending",
         "num_points": entry.num_points,
         "num_cameras": entry.num_cameras,
         "cameras": [name for name, _ in entry.images],
-        "prefix_tokens": entry.prefix.length if entry.prefix is not None else None,
-        "has_occupancy": entry.occupancy is not None,
+        "prefix_tokens": entry.prefix_tokens,
+        "has_occupancy": entry.has_occupancy,
         "bytes": entry.nbytes,
         "created": entry.created,
     }
@@ -39,7 +39,7 @@ def scene_status(engine: Engine, sid: str) -> dict:
 
 def scene_command(engine: Engine, sid: str) -> str | None:
     """The driving command the scene was uploaded with (None if it had none)."""
-    index = int(engine.entry(sid).batch.command[0])
+    index = engine.entry(sid).command
     return COMMANDS[index] if 0 <= index < len(COMMANDS) else None
 
 
@@ -49,7 +49,7 @@ async def register_scene(body: bytes, runtime: Runtime, engine: Engine) -> tuple
     Clients uploading the same body at once share one decode (one gets 201, the others 200).
     """
     sid = scene_id(body)
-    if sid in engine.cache:
+    if engine.has_scene(sid):
         return sid, False
     pending = runtime.registering.get(sid)
     if pending is not None:

@@ -52,6 +52,8 @@ class Settings(BaseSettings):
     api_key: SecretStr | None = Field(None, description="require 'Authorization: Bearer <key>' on /v1 routes")
     cors_origins: list[str] = Field(default_factory=list, description="origins allowed by CORS (off when empty)")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
+    engine_process: bool = Field(True, description="run the engine in a process of its own, beside the HTTP "
+                                 "server's (off: in a thread of the server's process, sharing its GIL)")
     warmup: bool = Field(True, description="run one scene through the model before reporting ready")
 
     @classmethod

@@ -1,5 +1,6 @@
 """The serving engine: batching scheduler, scene cache and the worker that owns the model (DESIGN §8)."""
 
+from .client import EngineClient
 from .config import EngineConfig
 from .engine import Engine, EngineStats
 from .errors import BatchFailed, Cancelled, DeadlineExceeded, Draining, EngineError, Overloaded, SceneNotFound
@@ -7,6 +8,6 @@ from .observer import EngineObserver
 from .requests import TokenEvent, TokenStream
 
 __all__ = [
-    "BatchFailed", "Cancelled", "DeadlineExceeded", "Draining", "Engine", "EngineConfig", "EngineError",
+    "BatchFailed", "Cancelled", "DeadlineExceeded", "Draining", "Engine", "EngineClient", "EngineConfig", "EngineError",
     "EngineObserver", "EngineStats", "Overloaded", "SceneNotFound", "TokenEvent", "TokenStream",
 ]

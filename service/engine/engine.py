@@ -34,7 +34,7 @@ from drivepi.clients.wire import Scene
 from drivepi.model.drivepi import DrivePI, PrefixState
 from drivepi.model.generation import GenerationResult, SamplingParams, SequenceText, TokenSampler, sample_rows
 from drivepi.model.grounding import AnswerWriter, RowFacts, SceneAccount
-from drivepi.model.preprocess import preprocess
+from drivepi.model.preprocess import SceneBatch, preprocess
 from drivepi.model.prompts import CAPTION_QUESTION
 
 from .config import EngineConfig
@@ -168,13 +168,29 @@ class Engine:
         """
         if self.scheduler.is_draining:
             raise Draining("the server is shutting down; retry on another replica")
-        if self.cache.get(scene_id, count=False) is not None:
+        if self.has_scene(scene_id):
             return False
         num_points = 0 if scene.lidar_points is None else len(scene.lidar_points)
-        entry = SceneEntry(preprocess([scene], self.model.config), num_points, len(scene.cameras), time.time(),
-                           images=tuple((camera.name, camera.image) for camera in scene.cameras))
+        return self.add_batch(scene_id, preprocess([scene], self.model.config), num_points, len(scene.cameras),
+                              images=tuple((camera.name, camera.image) for camera in scene.cameras))
+
+    def add_batch(self, scene_id: str, batch: SceneBatch, num_points: int, num_cameras: int,
+                  images: tuple[tuple[str, bytes], ...] = (), created: float | None = None) -> bool:
+        """Register an already preprocessed scene; False if it was known."""
+        if self.scheduler.is_draining:
+            raise Draining("the server is shutting down; retry on another replica")
+        if self.has_scene(scene_id):
+            return False
+        entry = SceneEntry(batch, num_points, num_cameras, time.time() if created is None else created, images=images)
         self.cache.put(scene_id, entry)
         return True
+
+    def has_scene(self, scene_id: str) -> bool:
+        return self.cache.get(scene_id, count=False) is not None
+
+    async def delete_scene(self, scene_id: str) -> bool:
+        """Forget a scene; False if it was not cached."""
+        return self.cache.delete(scene_id)
 
     def entry(self, scene_id: str) -> SceneEntry:
         entry = self.cache.get(scene_id)
@@ -210,15 +226,16 @@ class Engine:
         return await asyncio.wrap_future(item.future)
 
     async def generate(self, scene_id: str, question: str, params: SamplingParams = SamplingParams(),
-                       deadline: float | None = None) -> TokenStream:
-        """Start an answer; iterate the returned stream for tokens (its ``result`` holds the end)."""
+                       deadline: float | None = None, stream: TokenStream | None = None) -> TokenStream:
+        """Start an answer; iterate the returned stream for tokens (its ``result`` holds the end). ``stream``: where
+        the events go instead of a new stream on the running loop (the engine core process's, to its socket)."""
         question_ids = self.model.layout.question_ids(question)
         limit = self.model.config.text_config.max_position_embeddings
         submitted = time.monotonic()
         prefix = await self.prefix(scene_id, deadline)
         if prefix.length + len(question_ids) + params.max_new_tokens > limit:
             raise ValueError(f"question: {len(question_ids)} tokens plus max_new_tokens exceed the {limit}-token context")
-        stream = TokenStream(asyncio.get_running_loop())
+        stream = stream or TokenStream(asyncio.get_running_loop())
         sequence = Sequence(scene_id=scene_id, prefix=prefix, question_ids=question_ids, params=params,
                             stream=stream, deadline=deadline, submitted=submitted)
         stream.sequence = sequence
@@ -369,13 +386,14 @@ class Engine:
             for item in items:
                 item.fail(BatchFailed(f"occupancy heads failed: {exc}"))
             return
+        self.observer.on_batch("occupancy", len(items), time.monotonic() - started)
         for item, (labels, flow, account) in zip(items, results):
             entry = self.cache.get(item.scene_id, count=False)
             if entry is not None:
                 entry.occupancy, entry.flow, entry.account = labels, flow, account
-            item.resolve((labels, flow))
-        self.observer.on_batch("occupancy", len(items), time.monotonic() - started)
         self.cache.refresh()
+        for item, (labels, flow, _) in zip(items, results):
+            item.resolve((labels, flow))
 
     def _run_trajectories(self, items: list[TrajectoryItem]) -> None:
         started = self._started("trajectory", items)
@@ -387,12 +405,12 @@ class Engine:
                 log.exception("planning failed")
                 plans.append(exc)
         self.cache.refresh()  # the plans left their scenes' head maps on the prefixes: counted before answering
+        self.observer.on_batch("trajectory", len(items), time.monotonic() - started)
         for item, plan in zip(items, plans):
             if isinstance(plan, Exception):
                 item.fail(BatchFailed(f"trajectory head failed: {plan}"))
             else:
                 item.resolve(plan)
-        self.observer.on_batch("trajectory", len(items), time.monotonic() - started)
 
     def _join(self, joiners: list[Sequence]) -> None:
         self._join_batch(joiners, self._started("decode", joiners))

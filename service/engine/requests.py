@@ -5,7 +5,8 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import time
-from collections.abc import AsyncIterator
+import weakref
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -84,24 +85,29 @@ class TokenStream:
         self._queue: asyncio.Queue[TokenEvent | GenerationResult | BaseException] = asyncio.Queue()
         self.result: GenerationResult | None = None
         self.sequence: Sequence | None = None
+        self.channel: Channel = _loop_channel(loop)
+
+    @property
+    def queue_s(self) -> float | None:
+        """Seconds the answer waited before it joined the decode batch (None until it has)."""
+        sequence = self.sequence
+        return None if sequence is None or sequence.started is None else sequence.started - sequence.submitted
 
     def push(self, event: TokenEvent | GenerationResult | BaseException) -> None:
-        try:
-            self._loop.call_soon_threadsafe(self._queue.put_nowait, event)
-        except RuntimeError:  # the loop is closed: nobody is listening any more
-            pass
+        self.channel([(self, event)])
+
+    def deliver(self, event: TokenEvent | GenerationResult | BaseException) -> None:
+        """Put ``event`` in the queue (in the owning loop's thread)."""
+        self._queue.put_nowait(event)
 
     @staticmethod
     def push_all(events: list[tuple[TokenStream, TokenEvent | GenerationResult | BaseException]]) -> None:
-        """Deliver a decode step's events with one cross-thread call per event loop (not one per token)."""
-        by_loop: dict[asyncio.AbstractEventLoop, list] = {}
+        """Deliver a decode step's events with one call per channel (one hop per event loop, not one per token)."""
+        by_channel: dict[Channel, list] = {}
         for stream, event in events:
-            by_loop.setdefault(stream._loop, []).append((stream._queue, event))
-        for loop, pairs in by_loop.items():
-            try:
-                loop.call_soon_threadsafe(_put_all, pairs)
-            except RuntimeError:  # the loop is closed: nobody is listening any more
-                pass
+            by_channel.setdefault(stream.channel, []).append((stream, event))
+        for channel, pairs in by_channel.items():
+            channel(pairs)
 
     def cancel(self) -> None:
         if self.sequence is not None:
@@ -131,9 +137,27 @@ class TokenStream:
         return self.result
 
 
-def _put_all(pairs: list[tuple[asyncio.Queue, object]]) -> None:
-    for queue, event in pairs:
-        queue.put_nowait(event)
+# Where a stream's events go: a callable taking a step's (stream, event) pairs for streams that share it.
+Channel = Callable[[list[tuple[Any, Any]]], None]
+_LOOP_CHANNELS: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, Channel] = weakref.WeakKeyDictionary()
+
+
+def _loop_channel(loop: asyncio.AbstractEventLoop) -> Channel:
+    """One channel per event loop, so a step's events for its streams take one cross-thread call."""
+    channel = _LOOP_CHANNELS.get(loop)
+    if channel is None:
+        def channel(pairs: list[tuple[TokenStream, Any]]) -> None:
+            try:
+                loop.call_soon_threadsafe(_deliver_all, pairs)
+            except RuntimeError:  # the loop is closed: nobody is listening any more
+                pass
+        _LOOP_CHANNELS[loop] = channel
+    return channel
+
+
+def _deliver_all(pairs: list[tuple[TokenStream, Any]]) -> None:
+    for stream, event in pairs:
+        stream.deliver(event)
 
 
 @dataclass(eq=False)

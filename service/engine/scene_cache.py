@@ -52,6 +52,19 @@ class SceneEntry:
         return head_maps_nbytes(heads)
 
     @property
+    def prefix_tokens(self) -> int | None:
+        return None if self.prefix is None else self.prefix.length
+
+    @property
+    def has_occupancy(self) -> bool:
+        return self.occupancy is not None
+
+    @property
+    def command(self) -> int:
+        """The command index the scene was uploaded with (``len(COMMANDS)``: none)."""
+        return int(self.batch.command[0])
+
+    @property
     def nbytes(self) -> int:
         total = self.scene_bytes
         if self.prefix is not None:
@@ -77,6 +90,7 @@ class SceneCache:
         self._on_event = on_event
         self.hits = self.misses = self.evictions = 0
         self.nbytes = 0
+        self.version = 0  # grows with every change of what the cache holds or of an entry's bytes
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -123,6 +137,7 @@ class SceneCache:
             # running sum above is only good enough to decide what to shed.
             self.nbytes = sum(e.nbytes for e in self._entries.values())
             self.evictions += evicted
+            self.version += 1
         for _ in range(evicted):
             self._on_event("eviction")
 
@@ -131,4 +146,10 @@ class SceneCache:
             entry = self._entries.pop(scene_id, None)
             if entry is not None:
                 self.nbytes -= entry.nbytes
+                self.version += 1
         return entry is not None
+
+    def summary(self) -> dict[str, tuple[int | None, bool, int]]:
+        """Per scene id: (prefix tokens or None, whether its occupancy is cached, bytes)."""
+        with self._lock:
+            return {sid: (e.prefix_tokens, e.has_occupancy, e.nbytes) for sid, e in self._entries.items()}

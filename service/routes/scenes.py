@@ -48,7 +48,7 @@ async def get_scene(sid: str, engine: EngineDep) -> dict:
 
 @router.delete("/{sid}", status_code=204)
 async def delete_scene(sid: str, engine: EngineDep) -> Response:
-    if not engine.cache.delete(sid):
+    if not await engine.delete_scene(sid):
         raise ApiError(404, "scene_not_found", f"scene {sid} is not cached here")
     return Response(status_code=204)
 

@@ -6,8 +6,6 @@ from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
 
-from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE
-
 from ..deps import RuntimeDep
 
 router = APIRouter(tags=["system"])
@@ -44,24 +42,4 @@ async def metrics(runtime: RuntimeDep) -> Response:
 
 
 def model_card(runtime) -> dict:
-    model = runtime.model
-    if model is None:
-        return {"status": runtime.phase}
-    config = model.config
-    text = config.text_config
-    return {
-        "id": f"drivepi-{config.preset}",
-        "preset": config.preset,
-        "trained": bool(config.trained),
-        "device": str(model.device),
-        "dtype": str(model.dtype).removeprefix("torch."),
-        "parameters": sum(p.numel() for p in model.parameters()),
-        "llm": {"hidden_size": text.hidden_size, "layers": text.num_hidden_layers, "heads": text.num_attention_heads,
-                "kv_heads": text.num_key_value_heads, "vocab_size": text.vocab_size},
-        "vision_tokens": config.num_vision_tokens,
-        "prefix_tokens": int(model.layout.prefix_ids.numel()),
-        "grid": {"shape": list(GRID_SHAPE), "voxel_size": VOXEL_SIZE, "range_min": list(RANGE_MIN), "frame": "ego"},
-        "classes": list(CLASSES),
-        "free_label": FREE_LABEL,
-        "trajectory": {"waypoints": 6, "dt": 0.5},
-    }
+    return runtime.card or {"status": runtime.phase}

@@ -161,7 +161,7 @@ def test_sigterm_drains_in_flight_stream_then_exits_zero():
             def consume() -> None:
                 with server.client() as streaming, streaming.stream(
                         "POST", f"/v1/scenes/{sid}/answer",
-                        json={"question": QUESTION, "max_new_tokens": 40, "stream": True, "ignore_eos": True}) as response:
+                        json={"question": QUESTION, "max_new_tokens": 400, "stream": True, "ignore_eos": True}) as response:
                     for event in sse_events(response.iter_lines()):
                         events.append(event)
                         first_token.set()
