@@ -1,6 +1,6 @@
 """Continuous batching in-process and through HTTP, and a cached scene's TTFT right after an upload.
 
-    .venv/bin/python bench/serving.py --threads 1 --rounds 3
+    .venv/bin/python bench/serving.py --threads 1 --rounds 3 [--one-process]
 
 One run, the modes interleaved by round (the machine is noisy; ratios within a run are what count):
 
@@ -8,7 +8,9 @@ One run, the modes interleaved by round (the machine is noisy; ratios within a r
   occupancy computed, as after a scene's first caption or occupancy request; a new scene's heads run is
   ``bench/cadence.py``'s subject): the engine
   in this process with ``max_running=32`` and ``max_running=1``, and a spawned server (``python -m
-  drivepi.service``) with the same two settings, 32 streamed SSE answers at once from an httpx client;
+  drivepi.service``, its engine in a core process of its own) with the same two settings, 32 streamed SSE
+  answers at once from an httpx client (``--one-process``: also a server whose engine runs in a thread of
+  its own process, as before the engine core);
 - **TTFT through HTTP** of a question on a cached scene: idle, and sent right after a new scene's upload
   was answered (the server then decodes, preprocesses and prefills it beside the question).
 
@@ -37,6 +39,7 @@ from drivepi.model.checkpoint import load_default
 from drivepi.model.generation import SamplingParams
 from drivepi.model.world import generate_scene
 from drivepi.service.engine import EngineConfig
+from drivepi.service.runtime import tune_allocator
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the one server spawner (tests/support)
@@ -111,10 +114,15 @@ def main() -> None:
     parser.add_argument("--max-new-tokens", type=int, default=32)
     parser.add_argument("--scenes", type=int, default=4, help="distinct cached scenes")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--warmup-rounds", type=int, default=1, help="untimed rounds of every mode first (a fresh "
+                        "engine's first round runs at about half its rate)")
     parser.add_argument("--ttft-trials", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the engine and of the server")
+    parser.add_argument("--one-process", action="store_true", help="also a server with its engine in its own "
+                        "process's thread (--no-engine-process), in the same rounds")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    tune_allocator()  # as the server's engine core does
 
     world = [generate_scene(seed)[0] for seed in range(args.scenes)]
     bodies = [encode_scene(scene) for scene in world]
@@ -127,18 +135,28 @@ def main() -> None:
                for slots in (args.requests, 1)}
     servers = {slots: ServerProcess("--no-warmup", "--max-running", str(slots), threads=args.threads).wait_ready()
                for slots in (args.requests, 1)}
+    if args.one_process:
+        servers["one process"] = ServerProcess("--no-warmup", "--no-engine-process", "--max-running", str(args.requests),
+                                               threads=args.threads).wait_ready()
     try:
         sids = {slots: asyncio.run(prepare_server(server.url, bodies)) for slots, server in servers.items()}
         rates: dict[str, list[float]] = defaultdict(list)
-        for _ in range(args.rounds):
+        for round_number in range(args.warmup_rounds + args.rounds):
             for slots in (args.requests, 1):
                 seconds, tokens = asyncio.run(engine_throughput(engines[slots], work, params))
                 assert tokens == args.requests * args.max_new_tokens, tokens
-                rates[f"engine {slots}"].append(tokens / seconds)
+                if round_number >= args.warmup_rounds:
+                    rates[f"engine {slots}"].append(tokens / seconds)
                 seconds, tokens = asyncio.run(http_throughput(servers[slots].url, sids[slots], args.requests,
                                                               args.max_new_tokens))
                 assert tokens == args.requests * args.max_new_tokens, tokens
-                rates[f"http {slots}"].append(tokens / seconds)
+                if round_number >= args.warmup_rounds:
+                    rates[f"http {slots}"].append(tokens / seconds)
+            if args.one_process:
+                seconds, tokens = asyncio.run(http_throughput(servers["one process"].url, sids["one process"],
+                                                              args.requests, args.max_new_tokens))
+                if round_number >= args.warmup_rounds:
+                    rates["http one process"].append(tokens / seconds)
         for engine in engines.values():
             asyncio.run(engine.drain())
         busy = servers[args.requests]
@@ -152,7 +170,7 @@ def main() -> None:
     idle_ms, after_ms = statistics.median(idle) * 1000, statistics.median(after) * 1000
     print(f"tiny preset, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {args.threads} torch "
           f"thread(s) in the engine and the server, torch {torch.__version__}; {args.scenes} cached scenes, greedy, "
-          f"ignore_eos, max_new_tokens={args.max_new_tokens}; medians of {args.rounds} interleaved rounds\n")
+          f"ignore_eos, max_new_tokens={args.max_new_tokens}; medians of {args.rounds} interleaved rounds after {args.warmup_rounds} untimed\n")
     print("| measure | value | baseline | ratio | target |")
     print("|---|---|---|---|---|")
     print(f"| tokens/s in-process, {n} concurrent | `max_running={n}`: {rate[f'engine {n}']:.0f} | "
@@ -161,6 +179,10 @@ def main() -> None:
           f"`--max-running 1`: {rate['http 1']:.0f} | {rate[f'http {n}'] / rate['http 1']:.1f}× | ≥ 6× |")
     print(f"| HTTP vs in-process, {n} concurrent | HTTP: {rate[f'http {n}']:.0f} | in-process: "
           f"{rate[f'engine {n}']:.0f} | {rate[f'http {n}'] / rate[f'engine {n}']:.2f} | ≥ 0.9 |")
+    if args.one_process:
+        one = rate["http one process"]
+        print(f"| the same, engine in the server's process (`--no-engine-process`) | HTTP: {one:.0f} | in-process: "
+              f"{rate[f'engine {n}']:.0f} | {one / rate[f'engine {n}']:.2f} | |")
     print(f"| cached-scene TTFT via HTTP, ms (median of {args.ttft_trials}) | right after an upload: {after_ms:.0f} | "
           f"idle: {idle_ms:.0f} | {after_ms / idle_ms:.2f}× | ≤ 2× |")
 

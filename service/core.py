@@ -16,7 +16,7 @@ import sys
 from .engine.core import EngineCore, RecordingObserver
 from .engine.engine import Engine
 from .engine.ipc import Channel
-from .runtime import engine_config, load_served_model, model_card
+from .runtime import engine_config, load_served_model, model_card, tune_allocator
 from .settings import Settings
 
 
@@ -32,6 +32,7 @@ def main(argv: list[str]) -> int:
     settings = Settings.model_validate_json(args.settings)
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     channel = Channel(socket.socket(fileno=args.fd))
+    tune_allocator()
     try:
         model = load_served_model(settings)
     except Exception:

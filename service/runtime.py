@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import logging
 import threading
 import time
@@ -32,6 +33,26 @@ def resolve_device(settings: Settings) -> tuple[str, torch.dtype]:
     names = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
     dtype = names.get(settings.dtype) or (torch.bfloat16 if device == "cuda" else torch.float32)
     return device, dtype
+
+
+# glibc's mallopt parameters (malloc.h): M_TRIM_THRESHOLD, M_MMAP_THRESHOLD.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD_BYTES = 32 << 20  # glibc's largest: a decode step's tensors all come from the heap
+TRIM_THRESHOLD_BYTES = 256 << 20  # free heap kept for the next step, not handed back and faulted in again
+
+
+def tune_allocator() -> bool:
+    """Keep torch's CPU tensors on glibc's heap: by default an allocation above 128 KiB is its own mmap, freed
+    with munmap and page-faulted in again the next step, until glibc's adaptive threshold has grown (over
+    minutes of serving, so a fresh process runs ~2× slower at first: bench/serving.py, docs/engine.md).
+    Fixed thresholds reach the steady state at once, at the cost of up to 256 MiB of freed heap staying
+    resident. False where the C library is not glibc (nothing changed)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
+                    and libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES))
+    except (OSError, AttributeError):
+        return False
 
 
 def load_served_model(settings: Settings) -> DrivePI:
@@ -100,11 +121,12 @@ class Runtime:
     def load(self) -> None:
         """Load the model and start the engine, in this process or in one of its own (blocking: run it in a thread)."""
         s = self.settings
-        if s.engine_process:
+        if s.engine_process:  # the core tunes its own allocator
             self.engine = engine_client(s, self.metrics)
             self.engine.start()
             self.core_card = self.engine.card
         else:
+            tune_allocator()
             self.model = load_served_model(s)
             self.engine = Engine(self.model, engine_config(s), observer=self.metrics)
             self.engine.start()
