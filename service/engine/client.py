@@ -16,13 +16,12 @@ import concurrent.futures
 import itertools
 import json
 import logging
-import os
 import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence as Args
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,20 +95,21 @@ class _Health:
 
 
 class EngineClient:
-    """Example::
+    """``core_args`` are the core's flags after ``--fd`` (``runtime.engine_client`` builds them from the settings).
 
-        engine = EngineClient(["--model", "runs/x/checkpoint"], observer=metrics)
+    Example::
+
+        engine = runtime.engine_client(Settings(model="runs/x/checkpoint"), metrics)
         engine.start()                      # spawns the core, waits until it has loaded the model
         engine.add_scene(sid, scene)
         stream = await engine.generate(sid, "What is the safe action of the ego car?")
     """
 
-    def __init__(self, core_args: Args[str] = (), observer: EngineObserver | None = None,
-                 stall_timeout_s: float = 300.0, env: dict[str, str] | None = None) -> None:
+    def __init__(self, core_args: Sequence[str] = (), observer: EngineObserver | None = None,
+                 stall_timeout_s: float = 300.0) -> None:
         self.core_args = list(core_args)
         self.observer = observer or EngineObserver()
         self.stall_timeout_s = stall_timeout_s
-        self.env = env
         self.card: dict = {}
         self.config: DrivePIConfig | None = None
         self.process: subprocess.Popen | None = None
@@ -133,7 +133,7 @@ class EngineClient:
         """Spawn the core and wait until it has loaded the model (blocking: call it off the event loop)."""
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         command = [sys.executable, "-m", "drivepi.service.core", "--fd", str(theirs.fileno()), *self.core_args]
-        self.process = subprocess.Popen(command, pass_fds=[theirs.fileno()], env=self.env or os.environ.copy())
+        self.process = subprocess.Popen(command, pass_fds=[theirs.fileno()])
         theirs.close()
         self.channel = Channel(ours)
         self._reader = threading.Thread(target=self._read, name="drivepi-engine-client", daemon=True)
@@ -165,10 +165,6 @@ class EngineClient:
     @property
     def is_draining(self) -> bool:
         return self._draining or self._health.draining
-
-    @property
-    def fatal_error(self) -> str | None:
-        return self._health.fatal
 
     def stats(self) -> EngineStats:
         health = self._health

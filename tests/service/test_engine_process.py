@@ -76,15 +76,21 @@ def test_errors_keep_their_type_and_the_core_carries_on(make_client, engine_scen
     assert client.entry("scene-0").has_occupancy
 
 
+async def long_answer(client, scene_id: str, at_token: int, then) -> object:
+    """Stream a long answer; at token ``at_token`` call ``then()`` and stop reading if it returns True."""
+    stream = await client.generate(scene_id, QUESTIONS[0], SamplingParams(max_new_tokens=1000, ignore_eos=True))
+    async for event in stream:
+        if event.index == at_token and then():
+            break
+    return stream
+
+
 def test_a_cancelled_stream_frees_its_slot_in_the_core(make_client, engine_scenes):
     client = make_client()
     client.add_scene("scene-1", engine_scenes["scene-1"])
 
     async def main():
-        stream = await client.generate("scene-1", QUESTIONS[0], SamplingParams(max_new_tokens=1000, ignore_eos=True))
-        async for event in stream:
-            if event.index == 2:
-                break  # the consumer leaves: the stream tells the core
+        stream = await long_answer(client, "scene-1", 2, lambda: True)  # the consumer leaves: the stream tells the core
         await eventually(lambda: client.stats().running == 0)
         return stream
 
@@ -111,16 +117,9 @@ def test_a_dead_core_fails_what_waits_and_refuses_more(make_client, engine_scene
     client = make_client()
     client.add_scene("scene-0", engine_scenes["scene-0"])
 
-    async def main():
-        stream = await client.generate("scene-0", QUESTIONS[0], SamplingParams(max_new_tokens=1500, ignore_eos=True))
-        async for event in stream:
-            if event.index == 1:
-                os.kill(client.process.pid, signal.SIGKILL)
-        return stream
-
     started = time.monotonic()
     with pytest.raises(EngineError, match="died"):
-        run(main(), timeout=30)
+        run(long_answer(client, "scene-0", 1, lambda: os.kill(client.process.pid, signal.SIGKILL)), timeout=30)
     assert time.monotonic() - started < 20 and not client.is_alive
     with pytest.raises(EngineError, match="died"):
         run(client.occupancy("scene-0"))
