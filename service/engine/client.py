@@ -41,6 +41,7 @@ from .requests import TokenEvent, TokenStream
 log = logging.getLogger("drivepi.engine")
 TOKEN, END, ERROR = 0, 1, 2  # kinds of a step event (as the core writes them)
 READY_TIMEOUT_S = 600.0  # loading a checkpoint onto a device
+ADD_TIMEOUT_S = 60.0  # the core stores an upload's tensors at once; longer means it is wedged
 STOP_TIMEOUT_S = 10.0
 
 
@@ -212,8 +213,12 @@ class EngineClient:
         info = SceneInfo(num_points, len(scene.cameras), time.time(), int(batch.command[0]),
                          tuple((camera.name, camera.image) for camera in scene.cameras))
         meta = {"num_points": num_points, "num_cameras": len(scene.cameras), "created": info.created}
-        _, future = self._submit("add", scene_id, meta, pack_batch(batch), add=(scene_id, info))
-        return bool(future.result()[0])
+        rid, future = self._submit("add", scene_id, meta, pack_batch(batch), add=(scene_id, info))
+        try:
+            return bool(future.result(timeout=ADD_TIMEOUT_S)[0])
+        except concurrent.futures.TimeoutError:
+            self._cancel(rid)
+            raise EngineError(f"the engine core did not take the scene within {ADD_TIMEOUT_S:.0f} s") from None
 
     def has_scene(self, scene_id: str) -> bool:
         return scene_id in self._scenes

@@ -141,3 +141,18 @@ def test_server_with_a_dead_core_reports_it():
         assert wait_for(lambda: client.get("/livez").status_code == 503, timeout=10)
         assert error_of(client.post(f"/v1/scenes/{sid}/answer", json={"question": QUESTIONS[0]}), 503)["type"] == "engine_dead"
         assert client.post("/v1/scenes", content=b"x", headers=MSGPACK).status_code in (400, 503)
+
+
+def test_an_upload_to_a_wedged_core_times_out(make_client, engine_scenes, monkeypatch):
+    from drivepi.service.engine import client as client_module
+
+    client = make_client()
+    monkeypatch.setattr(client_module, "ADD_TIMEOUT_S", 0.5)
+    os.kill(client.process.pid, signal.SIGSTOP)
+    try:
+        with pytest.raises(EngineError, match="did not take the scene"):
+            client.add_scene("scene-1", engine_scenes["scene-1"])
+    finally:
+        os.kill(client.process.pid, signal.SIGCONT)
+    # Once the core runs again it stores the scene it was sent, and the mirror learns of it.
+    run(eventually(lambda: client.has_scene("scene-1"), timeout=10))
