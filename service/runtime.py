@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import ctypes
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -46,7 +47,11 @@ def tune_allocator() -> bool:
     with munmap and page-faulted in again the next step, until glibc's adaptive threshold has grown (over
     minutes of serving, so a fresh process runs ~2× slower at first: bench/serving.py, docs/engine.md).
     Fixed thresholds reach the steady state at once, at the cost of up to 256 MiB of freed heap staying
-    resident. False where the C library is not glibc (nothing changed)."""
+    resident. An operator's own ``MALLOC_MMAP_THRESHOLD_`` or ``MALLOC_TRIM_THRESHOLD_`` wins (the Docker
+    image sets a low one, for flat memory: docs/reliability.md). False when nothing was changed (those
+    set, or a C library that is not glibc)."""
+    if any(name in os.environ for name in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
+        return False
     try:
         libc = ctypes.CDLL("libc.so.6")
         return bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)

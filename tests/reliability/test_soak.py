@@ -1,5 +1,5 @@
 """Soak: ten minutes of mixed closed-loop load (bench/load.py's workload) after a two-minute warm-up; the
-server's resident memory may not grow by 5% or more, and nothing may fail.
+server's resident memory (its process and its engine core's) may not grow by 5% or more, and nothing may fail.
 
     .venv/bin/pytest -q -s -m slow tests/reliability/test_soak.py            # ~13 minutes
     SOAK_SECONDS=120 .venv/bin/pytest -q -s -m slow tests/reliability/test_soak.py
@@ -53,11 +53,13 @@ def test_soak_memory_is_flat_and_nothing_fails(monkeypatch):
     stop = threading.Event()
 
     def sample() -> None:
+        """The server's RSS and its engine core's, together (the core holds the model and the scene cache)."""
         started = time.monotonic()
+        pids = [server.process.pid, *server.children()]
         while not stop.wait(5.0):
-            rss = load.rss_mb(server.process.pid)
-            if rss is not None:
-                samples.append((time.monotonic() - started, rss))
+            sizes = [load.rss_mb(pid) for pid in pids]
+            if all(size is not None for size in sizes):
+                samples.append((time.monotonic() - started, sum(sizes)))
 
     sampler = threading.Thread(target=sample, daemon=True)
     try:

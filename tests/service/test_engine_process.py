@@ -8,7 +8,6 @@ import asyncio
 import os
 import signal
 import time
-from pathlib import Path
 
 import pytest
 from support import MSGPACK, ServerProcess, error_of, lidar_scene, upload, wait_for
@@ -126,11 +125,9 @@ def test_a_dead_core_fails_what_waits_and_refuses_more(make_client, engine_scene
 
 
 def core_pid(server: ServerProcess) -> int:
-    """The server's one child (spawned by whichever of its threads loaded the model)."""
-    tasks = Path(f"/proc/{server.process.pid}/task")
-    children = [pid for task in tasks.iterdir() for pid in (task / "children").read_text().split()]
+    children = server.children()
     assert len(children) == 1, children
-    return int(children[0])
+    return children[0]
 
 
 def test_server_with_a_dead_core_reports_it():
@@ -156,3 +153,13 @@ def test_an_upload_to_a_wedged_core_times_out(make_client, engine_scenes, monkey
         os.kill(client.process.pid, signal.SIGCONT)
     # Once the core runs again it stores the scene it was sent, and the mirror learns of it.
     run(eventually(lambda: client.has_scene("scene-1"), timeout=10))
+
+
+def test_the_allocator_setting_leaves_an_operators_own_alone(monkeypatch):
+    from drivepi.service.runtime import tune_allocator
+
+    monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "65536")  # the Docker image's choice: flat memory
+    assert tune_allocator() is False
+    monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_")
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    assert tune_allocator() is True  # glibc: the engine core's thresholds

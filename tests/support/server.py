@@ -98,6 +98,11 @@ class ServerProcess:
         """A plain httpx client on the server (tests that check the HTTP layer itself)."""
         return httpx.Client(base_url=self.url, timeout=kwargs.pop("timeout", 60.0), **kwargs)
 
+    def children(self) -> list[int]:
+        """The server's child processes (its engine core), spawned by whichever of its threads."""
+        tasks = Path(f"/proc/{self.process.pid}/task")
+        return [int(pid) for task in tasks.iterdir() for pid in (task / "children").read_text().split()]
+
     def terminate(self) -> None:
         """SIGTERM: the server drains, then exits 0."""
         self.process.send_signal(signal.SIGTERM)
