@@ -68,6 +68,8 @@ from .preprocess import EGO_FEATURES, NO_COMMAND, SceneBatch
 from .projector import BEVDecoder, BEVSkip, SpatialProjector, VoxelFeatureProjection
 from .tokenizer import load_tokenizer
 
+MAX_KEPT_PLANS = 8  # plan seeds a prefix keeps plans for (requests may name any seed; the default is the common one)
+
 
 @dataclass
 class PrefixState:
@@ -94,6 +96,9 @@ class PrefixState:
     heads: HeadInputs | None = field(default=None, repr=False, compare=False)
     # Held while ``heads`` is computed: two engine lanes asking for a new scene's maps at once compute them once.
     heads_lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False, compare=False)
+    # The planner's plan [6, 2] per plan seed, kept by the questions' forwards (start_answers): the planner's
+    # diffusion is a third of a one-question forward, and a scene's questions share their seed's plan.
+    plans: dict[int, torch.Tensor] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def length(self) -> int:
@@ -429,15 +434,16 @@ class DrivePI(PreTrainedModel):
 
     def text_embeddings(self, input_ids: torch.Tensor, inputs: HeadInputs | None = None,
                         answer_slots: torch.Tensor | None = None, noise: torch.Tensor | None = None,
-                        row_scene: torch.Tensor | None = None,
-                        row_sample: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
+                        row_scene: torch.Tensor | None = None, row_sample: torch.Tensor | None = None,
+                        row_plans: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
         """Token embeddings [R, L, C_l] of text rows with their grounding, and what the heads say about each row.
 
         ``inputs`` are the head inputs of the rows' S scenes (R / S rows per scene, scene by scene, as
         ``DynamicCache.batch_repeat_interleave`` lays out a scene's questions, unless ``row_scene`` [R] names
         each row's); ``answer_slots`` [R] the column of each row's answer slot (a question forward; None for
         decode steps, which carry no grounding); ``noise`` the action head's noise [S, K, 6, 2] for the plans,
-        row r's plan being sample ``row_sample[r]`` (default 0) of its scene (the scene's BEV read once for all).
+        row r's plan being sample ``row_sample[r]`` (default 0) of its scene (the scene's BEV read once for all);
+        ``row_plans`` [R, 6, 2] the rows' plans when they are known already (the planner then does not run).
         """
         embeds = self.llm.embed_tokens(input_ids)
         rows, cols, voxels = self.layout.written_positions(input_ids)
@@ -460,7 +466,7 @@ class DrivePI(PreTrainedModel):
             embeds = embeds.index_put((rows, cols), embeds[rows, cols] + added)
         if answer_slots is None or inputs is None:
             return embeds, None
-        facts = self._facts(inputs, scenes, rows, cols, readout, answer_slots, noise, row_sample)
+        facts = self._facts(inputs, scenes, rows, cols, readout, answer_slots, noise, row_sample, row_plans)
         if self.answer_slot is not None:
             slots = torch.arange(len(input_ids), device=input_ids.device)
             slot = self.answer_slot(facts)  # (R, C_l)
@@ -474,7 +480,7 @@ class DrivePI(PreTrainedModel):
     @torch.no_grad()
     def _facts(self, inputs: HeadInputs, scenes: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
                readout: VoxelReadout | None, answer_slots: torch.Tensor, noise: torch.Tensor | None,
-               row_sample: torch.Tensor | None) -> HeadFacts:
+               row_sample: torch.Tensor | None, row_plans: torch.Tensor | None = None) -> HeadFacts:
         """Each row's plan, and the heads at the question's last written position (before its answer slot)."""
         count, device = len(answer_slots), answer_slots.device
         last = torch.full((count,), -1, dtype=torch.long, device=device)
@@ -489,11 +495,11 @@ class DrivePI(PreTrainedModel):
         if readout is not None and bool(has.any()):
             picked = last[has]
             probs[has], label[has], flow[has] = readout.probs[picked], readout.label[picked], readout.flow[picked]
-        action = self.heads["action"]
-        samples = 1 if noise is None else noise.shape[1]
-        steps = action(inputs, samples, noise=noise).float()  # (S, K, 6, 2)
-        sample = torch.zeros_like(scenes) if row_sample is None else row_sample
-        return HeadFacts(plan=steps[scenes, sample], has_voxel=has, readout=VoxelReadout(probs, label, flow),
+        if row_plans is None:
+            samples = 1 if noise is None else noise.shape[1]
+            steps = self.heads["action"](inputs, samples, noise=noise).float()  # (S, K, 6, 2)
+            row_plans = steps[scenes, torch.zeros_like(scenes) if row_sample is None else row_sample]
+        return HeadFacts(plan=row_plans, has_voxel=has, readout=VoxelReadout(probs, label, flow),
                          ego=inputs.ego[scenes], ego_mask=inputs.ego_mask[scenes], command=inputs.command[scenes])
 
     def _text_positions(self) -> contextlib.AbstractContextManager:
@@ -503,14 +509,14 @@ class DrivePI(PreTrainedModel):
                      answer_slots: torch.Tensor | None = None, noise: torch.Tensor | None = None,
                      attention_mask: torch.Tensor | None = None, position_ids: torch.Tensor | None = None,
                      context: torch.Tensor | None = None, row_scene: torch.Tensor | None = None,
-                     shared_prefix: SharedPrefix | None = None,
-                     row_sample: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
+                     shared_prefix: SharedPrefix | None = None, row_sample: torch.Tensor | None = None,
+                     row_plans: torch.Tensor | None = None) -> tuple[torch.Tensor, HeadFacts | None]:
         """Extend ``cache`` by text rows ``input_ids`` [R, L]: their last hidden states [R, L, C_l] and head facts.
 
         ``context`` [R, C_l] is each row's answer context (``HeadFacts.context``), for decode steps;
         ``shared_prefix`` the scenes' prefixes when ``cache`` holds only the rows' own tokens (attention.py).
         """
-        embeds, facts = self.text_embeddings(input_ids, inputs, answer_slots, noise, row_scene, row_sample)
+        embeds, facts = self.text_embeddings(input_ids, inputs, answer_slots, noise, row_scene, row_sample, row_plans)
         if context is not None:
             embeds = embeds + context[:, None].to(embeds.dtype)
         extra = {} if shared_prefix is None else {"shared_prefix": shared_prefix}
@@ -593,11 +599,20 @@ class DrivePI(PreTrainedModel):
             for sample, key in enumerate(keys):
                 noise[scene, sample] = (plan_noise(key, 1)[0, 0] if isinstance(key, int)
                                         else torch.randn(NUM_WAYPOINTS, 2))
+        row_keys = [plans[scene][sample] for scene, sample in zip(row_scene.tolist(), row_sample)]
+        known = all(key in scene_of[scene].plans for scene, key in zip(row_scene.tolist(), row_keys))
+        row_plans = torch.stack([scene_of[scene].plans[key] for scene, key in zip(row_scene.tolist(), row_keys)]) \
+            if known else None
         batch_inputs = HeadInputs.concat([self.head_inputs(prefix) for prefix in scene_of])
         hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise, attention_mask=mask,
                                           position_ids=positions, row_scene=row_scene,
                                           shared_prefix=share_prefixes(prefixes),
-                                          row_sample=torch.tensor(row_sample, device=device))
+                                          row_sample=torch.tensor(row_sample, device=device), row_plans=row_plans)
+        if not known:
+            for row, (scene, key) in enumerate(zip(row_scene.tolist(), row_keys)):
+                kept = scene_of[scene].plans
+                if isinstance(key, int) and (key in kept or len(kept) < MAX_KEPT_PLANS):
+                    kept[key] = facts.plan[row].clone()
         logits = self.next_token_logits(hidden[torch.arange(count, device=device), lengths - 1])
         return cache, real, logits, facts
 
