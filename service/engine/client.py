@@ -32,14 +32,13 @@ from drivepi.model.config import DrivePIConfig
 from drivepi.model.generation import GenerationResult, SamplingParams
 from drivepi.model.preprocess import preprocess
 
-from .engine import EngineStats
+from .engine import EngineStats, _SafeObserver
 from .errors import Draining, EngineError, SceneNotFound
-from .ipc import Channel, ChannelClosed, pack_batch, unpack_arrays, unpack_error
+from .ipc import END, TOKEN, Channel, ChannelClosed, pack_batch, unpack_arrays, unpack_error
 from .observer import EngineObserver
 from .requests import TokenEvent, TokenStream
 
 log = logging.getLogger("drivepi.engine")
-TOKEN, END, ERROR = 0, 1, 2  # kinds of a step event (as the core writes them)
 READY_TIMEOUT_S = 600.0  # loading a checkpoint onto a device
 ADD_TIMEOUT_S = 60.0  # the core stores an upload's tensors at once; longer means it is wedged
 STOP_TIMEOUT_S = 10.0
@@ -61,6 +60,10 @@ class SceneInfo:
 
     def image(self, name: str) -> bytes | None:
         return next((image for camera, image in self.images if camera == name), None)
+
+    def take(self, row: list) -> None:
+        """The core's ``SceneEntry.status_row`` for this scene."""
+        self.prefix_tokens, self.has_occupancy, self.nbytes = row
 
 
 class RemoteTokenStream(TokenStream):
@@ -109,7 +112,7 @@ class EngineClient:
     def __init__(self, core_args: Sequence[str] = (), observer: EngineObserver | None = None,
                  stall_timeout_s: float = 300.0) -> None:
         self.core_args = list(core_args)
-        self.observer = observer or EngineObserver()
+        self.observer = _SafeObserver(observer or EngineObserver())  # replayed hooks log their failures
         self.stall_timeout_s = stall_timeout_s
         self.card: dict = {}
         self.config: DrivePIConfig | None = None
@@ -315,11 +318,10 @@ class EngineClient:
             except ChannelClosed:
                 pass
 
-    def _update(self, scene_id: str, scene: list) -> None:
-        prefix_tokens, has_occupancy, nbytes = scene
+    def _update(self, scene_id: str, row: list) -> None:
         info = self._scenes.get(scene_id)
-        if info is not None and nbytes:
-            info.prefix_tokens, info.has_occupancy, info.nbytes = prefix_tokens, has_occupancy, nbytes
+        if info is not None and row[2]:  # no bytes: the core no longer holds it (the next summary drops it)
+            info.take(row)
 
     def _death(self) -> str:
         status = None if self.process is None else self.process.poll()
@@ -360,7 +362,7 @@ class EngineClient:
             if kind == "ok" and add is not None and value[0]:
                 sid, info = add
                 info.frame = self._frames
-                info.prefix_tokens, info.has_occupancy, info.nbytes = value[1]
+                info.take(value[1])
                 self._scenes[sid] = info
             if future is not None and not future.done():
                 if kind == "ok":
@@ -392,10 +394,7 @@ class EngineClient:
 
     def _replay(self, hooks: list) -> None:
         for name, *args in hooks:
-            try:
-                getattr(self.observer, name)(*args)
-            except Exception:  # a metrics bug must not break serving
-                log.exception("observer hook %s failed", name)
+            getattr(self.observer, name)(*args)
 
     def _reconcile(self, scenes: dict[str, list]) -> None:
         """The core's cache as of this frame: scenes confirmed before it and absent from it were evicted."""
@@ -407,7 +406,7 @@ class EngineClient:
                     if info.frame < frame:
                         del self._scenes[sid]
                 else:
-                    info.prefix_tokens, info.has_occupancy, info.nbytes = row
+                    info.take(row)
 
     def _close(self) -> None:
         """The core is gone: fail what waits on it."""

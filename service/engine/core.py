@@ -29,13 +29,12 @@ from drivepi.model.generation import GenerationResult, SamplingParams
 
 from .engine import Engine
 from .errors import EngineError
-from .ipc import Channel, ChannelClosed, pack_arrays, pack_error, unpack_batch
+from .ipc import END, ERROR, TOKEN, Channel, ChannelClosed, pack_arrays, pack_error, unpack_batch
 from .observer import EngineObserver
 from .requests import TokenEvent
 
 log = logging.getLogger("drivepi.engine")
 BEAT_S = 0.05
-TOKEN, END, ERROR = 0, 1, 2  # kinds of a step event
 
 
 class RecordingObserver(EngineObserver):
@@ -186,7 +185,7 @@ class EngineCore:
     def _scene(self, sid: str) -> list:
         """What the service's mirror of the cache keeps about a scene: prefix tokens, occupancy cached, bytes."""
         entry = self.engine.cache.get(sid, count=False)
-        return [None, False, 0] if entry is None else [entry.prefix_tokens, entry.has_occupancy, entry.nbytes]
+        return [None, False, 0] if entry is None else list(entry.status_row)
 
     async def _prefix(self, sid: str, deadline: float | None) -> list:
         await self.engine.prefix(sid, deadline)

@@ -25,6 +25,7 @@ from drivepi.model.preprocess import SceneBatch
 from . import errors
 
 HEADER = struct.Struct(">I")
+TOKEN, END, ERROR = 0, 1, 2  # kinds of a step frame's events
 
 
 class ChannelClosed(ConnectionError):

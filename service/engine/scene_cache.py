@@ -60,6 +60,11 @@ class SceneEntry:
         return self.occupancy is not None
 
     @property
+    def status_row(self) -> tuple[int | None, bool, int]:
+        """What the engine core tells the server's mirror about the entry: prefix tokens, occupancy cached, bytes."""
+        return self.prefix_tokens, self.has_occupancy, self.nbytes
+
+    @property
     def command(self) -> int:
         """The command index the scene was uploaded with (``len(COMMANDS)``: none)."""
         return int(self.batch.command[0])
@@ -152,4 +157,4 @@ class SceneCache:
     def summary(self) -> dict[str, tuple[int | None, bool, int]]:
         """Per scene id: (prefix tokens or None, whether its occupancy is cached, bytes)."""
         with self._lock:
-            return {sid: (e.prefix_tokens, e.has_occupancy, e.nbytes) for sid, e in self._entries.items()}
+            return {sid: entry.status_row for sid, entry in self._entries.items()}
