@@ -599,9 +599,10 @@ class DrivePI(PreTrainedModel):
             for sample, key in enumerate(keys):
                 noise[scene, sample] = (plan_noise(key, 1)[0, 0] if isinstance(key, int)
                                         else torch.randn(NUM_WAYPOINTS, 2))
-        row_keys = [plans[scene][sample] for scene, sample in zip(row_scene.tolist(), row_sample)]
-        known = all(key in scene_of[scene].plans for scene, key in zip(row_scene.tolist(), row_keys))
-        row_plans = torch.stack([scene_of[scene].plans[key] for scene, key in zip(row_scene.tolist(), row_keys)]) \
+        row_scenes = row_scene.tolist()
+        row_keys = [plans[scene][sample] for scene, sample in zip(row_scenes, row_sample)]
+        known = all(key in scene_of[scene].plans for scene, key in zip(row_scenes, row_keys))
+        row_plans = torch.stack([scene_of[scene].plans[key] for scene, key in zip(row_scenes, row_keys)]) \
             if known else None
         batch_inputs = HeadInputs.concat([self.head_inputs(prefix) for prefix in scene_of])
         hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise, attention_mask=mask,
@@ -609,7 +610,7 @@ class DrivePI(PreTrainedModel):
                                           shared_prefix=share_prefixes(prefixes),
                                           row_sample=torch.tensor(row_sample, device=device), row_plans=row_plans)
         if not known:
-            for row, (scene, key) in enumerate(zip(row_scene.tolist(), row_keys)):
+            for row, (scene, key) in enumerate(zip(row_scenes, row_keys)):
                 kept = scene_of[scene].plans
                 if isinstance(key, int) and (key in kept or len(kept) < MAX_KEPT_PLANS):
                     kept[key] = facts.plan[row].clone()

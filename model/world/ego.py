@@ -18,14 +18,14 @@ from drivepi.model.world.layout import RoadLayout
 
 EGO_SIZE = (4.084, 1.85, 1.56)  # nuScenes ego (Renault Zoe) length, width, height
 EGO_CENTER_AHEAD = 1.3  # the ego box centre sits this far ahead of the rear axle (the ego origin)
+COMMAND_LATERAL = 2.0  # m of final sideways offset that makes a turn command
+STOP_DISTANCE = 2.0  # m travelled in 3 s below which the safe action is "stop"
+STOP_ACTION = 3  # index of "Stop." in prompts.ACTIONS; 0…2 follow wire.COMMANDS
 
 
 def on_ego_footprint(points: np.ndarray) -> np.ndarray:
     """bool [P]: which of ``points`` [P, ≥2] (ego frame) lie over the ego car's footprint."""
     return (np.abs(points[:, 0] - EGO_CENTER_AHEAD) <= EGO_SIZE[0] / 2) & (np.abs(points[:, 1]) <= EGO_SIZE[1] / 2)
-COMMAND_LATERAL = 2.0  # m of final sideways offset that makes a turn command
-STOP_DISTANCE = 2.0  # m travelled in 3 s below which the safe action is "stop"
-STOP_ACTION = 3  # index of "Stop." in prompts.ACTIONS; 0…2 follow wire.COMMANDS
 
 
 def travelled(t: np.ndarray, speed: float, accel: float) -> np.ndarray:

@@ -61,15 +61,15 @@ class RecordingObserver(EngineObserver):
 
 
 class RemoteStream:
-    """What the engine pushes an answer's events into, here: the core's channel, by request number."""
+    """What the engine pushes an answer's events into, here: the core's socket, by request number."""
 
-    def __init__(self, rid: int, channel: Callable[[list[tuple[RemoteStream, Any]]], None]) -> None:
+    def __init__(self, rid: int, sink: Callable[[list[tuple[RemoteStream, Any]]], None]) -> None:
         self.rid = rid
-        self.channel = channel
+        self.sink = sink
         self.sequence = None
 
     def push(self, event: Any) -> None:
-        self.channel([(self, event)])
+        self.sink([(self, event)])
 
     def cancel(self) -> None:
         if self.sequence is not None:

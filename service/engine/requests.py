@@ -85,7 +85,7 @@ class TokenStream:
         self._queue: asyncio.Queue[TokenEvent | GenerationResult | BaseException] = asyncio.Queue()
         self.result: GenerationResult | None = None
         self.sequence: Sequence | None = None
-        self.channel: Channel = _loop_channel(loop)
+        self.sink: EventSink = _loop_sink(loop)
 
     @property
     def queue_s(self) -> float | None:
@@ -94,7 +94,7 @@ class TokenStream:
         return None if sequence is None or sequence.started is None else sequence.started - sequence.submitted
 
     def push(self, event: TokenEvent | GenerationResult | BaseException) -> None:
-        self.channel([(self, event)])
+        self.sink([(self, event)])
 
     def deliver(self, event: TokenEvent | GenerationResult | BaseException) -> None:
         """Put ``event`` in the queue (in the owning loop's thread)."""
@@ -102,12 +102,12 @@ class TokenStream:
 
     @staticmethod
     def push_all(events: list[tuple[TokenStream, TokenEvent | GenerationResult | BaseException]]) -> None:
-        """Deliver a decode step's events with one call per channel (one hop per event loop, not one per token)."""
-        by_channel: dict[Channel, list] = {}
+        """Deliver a decode step's events with one call per sink (one hop per event loop, not one per token)."""
+        by_sink: dict[EventSink, list] = {}
         for stream, event in events:
-            by_channel.setdefault(stream.channel, []).append((stream, event))
-        for channel, pairs in by_channel.items():
-            channel(pairs)
+            by_sink.setdefault(stream.sink, []).append((stream, event))
+        for sink, pairs in by_sink.items():
+            sink(pairs)
 
     def cancel(self) -> None:
         if self.sequence is not None:
@@ -138,21 +138,21 @@ class TokenStream:
 
 
 # Where a stream's events go: a callable taking a step's (stream, event) pairs for streams that share it.
-Channel = Callable[[list[tuple[Any, Any]]], None]
-_LOOP_CHANNELS: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, Channel] = weakref.WeakKeyDictionary()
+EventSink = Callable[[list[tuple[Any, Any]]], None]
+_LOOP_SINKS: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, EventSink] = weakref.WeakKeyDictionary()
 
 
-def _loop_channel(loop: asyncio.AbstractEventLoop) -> Channel:
-    """One channel per event loop, so a step's events for its streams take one cross-thread call."""
-    channel = _LOOP_CHANNELS.get(loop)
-    if channel is None:
-        def channel(pairs: list[tuple[TokenStream, Any]]) -> None:
+def _loop_sink(loop: asyncio.AbstractEventLoop) -> EventSink:
+    """One sink per event loop, so a step's events for its streams take one cross-thread call."""
+    sink = _LOOP_SINKS.get(loop)
+    if sink is None:
+        def sink(pairs: list[tuple[TokenStream, Any]]) -> None:
             try:
                 loop.call_soon_threadsafe(_deliver_all, pairs)
             except RuntimeError:  # the loop is closed: nobody is listening any more
                 pass
-        _LOOP_CHANNELS[loop] = channel
-    return channel
+        _LOOP_SINKS[loop] = sink
+    return sink
 
 
 def _deliver_all(pairs: list[tuple[TokenStream, Any]]) -> None:
