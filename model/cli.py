@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from drivepi.clients.wire import CLASSES, FREE_LABEL
+from drivepi.clients.wire import CLASSES, FREE_LABEL, MOVABLE_CLASSES
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -44,7 +44,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--heads-scenes", type=int, default=1200, help="the heads stage: scenes in its prefix cache")
     train.add_argument("--heads-batch-size", type=int, default=4, help="the heads stage: cached scenes per step")
     train.add_argument("--heads-parts", default="neck,occupancy,flow",
-                       help="the heads stage: what it trains, some of neck, occupancy, flow")
+                       help="the heads stage: what it trains, some of neck, occupancy, flow, objects (the object head)")
     train.add_argument("--plan-scenes", type=int, default=1200, help="the plan stage: scenes in its prefix cache")
     train.add_argument("--plan-batch-size", type=int, default=16, help="the plan stage: cached scenes per step")
     train.add_argument("--checkpoint-every", type=int, default=25, help="steps between checkpoints")
@@ -212,8 +212,10 @@ def run_frame_check(model, frame: str) -> None:
     """The label-free LiDAR consistency of the model's occupancy on a real frame (nuScenes frame.json layout)."""
     from drivepi.clients.nuscenes import boxes_from_frame, scene_from_frame
 
+    from .evaluate import object_threshold
     from .metrics.consistency import lidar_consistency
-    from .metrics.objects import agent_check
+    from .metrics.objects import agent_check, object_matches, object_percentages
+    from .preprocess import preprocess
 
     try:
         scene = scene_from_frame(frame)
@@ -231,6 +233,14 @@ def run_frame_check(model, frame: str) -> None:
         print(f"annotated agents (≥ 5 returns, in the grid): {agents['found']:.1f} % of {int(agents['boxes'])} found, "
               f"{agents['named']:.1f} % of those named right; {agents['phantoms']:.1f} % of the "
               f"{int(agents['agents_drawn'])} agents the occupancy draws stand where no agent is annotated")
+        objects = model.objects(model.encode(preprocess([scene], model.config)))
+        if objects is not None:
+            agent = [i for i, name in enumerate(names) if name in MOVABLE_CLASSES]
+            found = object_percentages(object_matches(
+                objects[0].float().cpu().numpy(), np.asarray(boxes)[agent],
+                np.array([MOVABLE_CLASSES.index(names[i]) for i in agent]), object_threshold(model.config)))
+            print(f"the object head: {found['recall']:.1f} % of the {len(agent)} annotated agents found (a centre of "
+                  f"their class within 2 m), {found['precision']:.1f} % of its centres on one")
 
 
 def run_eval(args: argparse.Namespace) -> None:

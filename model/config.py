@@ -128,6 +128,14 @@ class DrivePIConfig(PreTrainedConfig):
     # The occupancy head also reads the newest sweep's returns per voxel (encoder.voxel_returns, its LidarBranch).
     use_voxel_returns: bool = False
     returns_channels: int = 32
+    # An object head (heads.ObjectHead): agent boxes from a centre heatmap per movable class. A centre scoring
+    # object_threshold or more is an agent to a caption, which then names and counts those instead of the
+    # occupancy's connected groups (None: the groups) and to `drivepi eval`'s object figures (None: 0.3).
+    use_object_head: bool = False
+    object_threshold: float | None = None
+    # With an object head: the free voxels inside an agent box scoring this or more take its class (an agent's
+    # far side, which no ray reaches; heads.complete_agents). None: the occupancy head's voxels as they are.
+    agent_fill_threshold: float | None = None
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50

@@ -58,11 +58,13 @@ def world_sample(config: DrivePIConfig, seed: int, index: int, qa: QAConfig) -> 
                   torch.tensor(trajectory_steps(truth.trajectory)), records)
 
 
-def world_truth(seed: int, index: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Occupancy labels uint8 [X, Y, Z] and flow float32 [X, Y, Z, 2] of scene ``index`` (cameras not rendered:
-    the world and the LiDAR draw from their own streams, so the truth is :func:`world_sample`'s)."""
+def world_truth(seed: int, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Occupancy labels uint8 [X, Y, Z], flow float32 [X, Y, Z, 2], agent boxes float32 [M, 9] and their classes
+    uint8 [M] of scene ``index`` (cameras not rendered: the world and the LiDAR draw from their own streams, so
+    the truth is :func:`world_sample`'s)."""
     _, truth = generate_scene(scene_seed(seed, index), WorldConfig(with_cameras=False))
-    return torch.from_numpy(truth.labels), torch.from_numpy(truth.flow)
+    return (torch.from_numpy(truth.labels), torch.from_numpy(truth.flow), torch.from_numpy(truth.boxes),
+            torch.from_numpy(truth.box_labels))
 
 
 class TruthIndices(Dataset):
@@ -74,10 +76,10 @@ class TruthIndices(Dataset):
     def __len__(self) -> int:
         return len(self.indices)
 
-    def __getitem__(self, position: int) -> tuple[int, torch.Tensor, torch.Tensor]:
+    def __getitem__(self, position: int) -> tuple[int, dict[str, torch.Tensor]]:
         torch.set_num_threads(1)
         index = self.indices[position]
-        return index, *world_truth(self.seed, index)
+        return index, truth_tensors(*world_truth(self.seed, index))
 
 
 def process_indices(start: int, stride: int) -> Iterator[int]:
@@ -121,15 +123,19 @@ INFO = "dataset.json"
 BATCH_FIELDS = ("points", "intrinsics", "cam_to_ego", "camera_mask", "ego", "ego_mask", "command")
 
 
-def truth_tensors(labels: torch.Tensor, flow: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Labels [X, Y, Z] and flow [X, Y, Z, 2] as stored: the flow only where it moves."""
+def truth_tensors(labels: torch.Tensor, flow: torch.Tensor, boxes: torch.Tensor | None = None,
+                  box_labels: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Labels [X, Y, Z] and flow [X, Y, Z, 2] as stored (the flow only where it moves), with the agent boxes when given."""
     moving = flow.abs().sum(dim=-1).flatten().nonzero().flatten()
-    return {"labels": labels, "flow_index": moving.to(torch.int32), "flow_values": flow.reshape(-1, 2)[moving]}
+    tensors = {"labels": labels, "flow_index": moving.to(torch.int32), "flow_values": flow.reshape(-1, 2)[moving]}
+    if boxes is not None and box_labels is not None:
+        tensors.update(boxes=boxes, box_labels=box_labels)
+    return tensors
 
 
 def truth_from_tensors(labels: torch.Tensor, flow_index: torch.Tensor,
                        flow_values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The inverse of :func:`truth_tensors`: labels and the dense float32 flow."""
+    """The inverse of :func:`truth_tensors` for the grids: labels and the dense float32 flow."""
     flow = torch.zeros(labels.numel(), 2, dtype=torch.float32)
     flow[flow_index.long()] = flow_values
     return labels, flow.view(*labels.shape, 2)

@@ -18,12 +18,14 @@ Example::
 from __future__ import annotations
 
 import contextlib
+import math
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase, Qwen2Model
@@ -52,15 +54,20 @@ from .heads import (
     ActionDiffusionHead,
     BranchBlock,
     BranchProjection,
+    CentreHeatmap,
     DenseNeck,
     DenseTargets,
     FlowHead,
     HeadInputs,
     NeckFuse,
     NeckOutput,
+    ObjectHead,
     OccupancyHead,
     SpatialCondition,
+    agents_at,
+    complete_agents,
     in_ego_clearance,
+    voxel_centres,
 )
 from .layout import PromptLayout
 from .predict import Prediction, predict
@@ -164,9 +171,9 @@ def row_scenes(rows: torch.Tensor, num_rows: int, num_scenes: int) -> torch.Tens
 
 def head_maps_nbytes(heads: HeadInputs) -> int:
     """Bytes of the maps a prefix keeps once its heads have read it (``PrefixState.heads``): F_out, the dense
-    neck's map and the LiDAR branches' maps (the ego status and command are the prefix's own)."""
-    return sum(t.numel() * t.element_size() for t in (heads.features, heads.dense, heads.motion, heads.returns)
-               if t is not None)
+    neck's map, the LiDAR branches' maps and the decoded agents (the ego status and command are the prefix's own)."""
+    return sum(t.numel() * t.element_size()
+               for t in (heads.features, heads.dense, heads.motion, heads.returns, heads.agents) if t is not None)
 
 
 def share_prefixes(prefixes: Sequence[PrefixState]) -> SharedPrefix:
@@ -278,6 +285,8 @@ class DrivePI(PreTrainedModel):
             "flow": FlowHead(config),
             "action": ActionDiffusionHead(config),
         })
+        if config.use_object_head:
+            self.heads["objects"] = ObjectHead(config)
         self.tokenizer: PreTrainedTokenizerBase | None = None
         self.layout: PromptLayout | None = None
         self.post_init()
@@ -296,6 +305,9 @@ class DrivePI(PreTrainedModel):
             init.zeros_(module.bias)
             with torch.no_grad():
                 module.weight[:, : module.out_channels, 0, 0].copy_(torch.eye(module.out_channels))
+        elif isinstance(module, CentreHeatmap):
+            init.normal_(module.weight, std=0.01)
+            init.constant_(module.bias, -math.log(9.0))  # sigmoid = 0.1
         elif isinstance(module, nn.Conv2d):
             init.kaiming_normal_(module.weight, nonlinearity="relu")
         elif isinstance(module, SpatialProjector):
@@ -400,6 +412,9 @@ class DrivePI(PreTrainedModel):
         inputs = self.head_inputs(prefix)
         occupancy, flow = self.heads["occupancy"], self.heads["flow"]
         labels = occupancy.decode(occupancy(inputs), inputs)
+        threshold = self.config.agent_fill_threshold
+        if threshold is not None and "objects" in self.heads:
+            labels = complete_agents(labels, self.agents(inputs), threshold)
         return labels, agents_only(flow.decode(flow(inputs), inputs), labels)
 
     @torch.no_grad()
@@ -414,11 +429,34 @@ class DrivePI(PreTrainedModel):
         labels, flow = self.dense_heads(prefix)
         return HeadOutputs(occupancy=labels, flow=flow, trajectory=self.plan(prefix, num_samples, seed))
 
+    def agents(self, inputs: HeadInputs) -> torch.Tensor | None:
+        """The object head's strongest agents [B, K, 9] (``heads.AGENT_FIELDS``), kept on ``inputs`` once decoded
+        (a scene's kept inputs then answer every question with them); None without an object head."""
+        if "objects" not in self.heads:
+            return None
+        if inputs.agents is None:
+            head = self.heads["objects"]
+            with torch.no_grad():
+                inputs.agents = head.decode(head(inputs), inputs)
+        return inputs.agents
+
+    def objects(self, prefix: PrefixState) -> torch.Tensor | None:
+        """:meth:`agents` of a prefix's scenes."""
+        return self.agents(self.head_inputs(prefix))
+
+    def scene_accounts(self, prefix: PrefixState, labels: np.ndarray, flow: np.ndarray) -> list[SceneAccount]:
+        """A caption's account of each scene of ``prefix`` (road layout, "Nearby: …") from its occupancy ``labels``
+        [B, X, Y, Z] and ``flow`` (what its routes return) and, with an object head and ``object_threshold``, the
+        agents it finds."""
+        threshold = self.config.object_threshold
+        objects = None if threshold is None else self.objects(prefix)
+        found = [None] * len(labels) if objects is None else objects.float().cpu().numpy()
+        return [describe_scene(labels[i], flow[i], found[i], threshold or 0.0) for i in range(len(labels))]
+
     def describe_scene(self, prefix: PrefixState) -> SceneAccount:
-        """A caption's account of one scene (road layout, "Nearby: …") from its occupancy and flow (what its
-        routes return)."""
+        """A caption's account of one scene (:meth:`scene_accounts`)."""
         labels, flow = self.dense_heads(prefix)
-        return describe_scene(labels[0].cpu().numpy(), flow[0].cpu().numpy())
+        return self.scene_accounts(prefix, labels.cpu().numpy(), flow.cpu().numpy())[0]
 
     def read_voxels(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor) -> VoxelReadout:
         """The occupancy and flow heads at ``voxels`` [N, 3] of scenes ``scenes`` [N]: what their routes return there."""
@@ -427,8 +465,16 @@ class DrivePI(PreTrainedModel):
         logits = occupancy.at(inputs, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
         flow = flow_head.at(inputs, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
         label = logits.argmax(dim=-1)
-        label[in_ego_clearance(voxels, tuple(self.config.occupancy_grid))] = FREE_LABEL
-        return VoxelReadout(logits.softmax(dim=-1), label, agents_only(flow, label))
+        clear = in_ego_clearance(voxels, tuple(self.config.occupancy_grid))
+        label[clear] = FREE_LABEL
+        probs = logits.softmax(dim=-1)
+        threshold = self.config.agent_fill_threshold
+        if threshold is not None and "objects" in self.heads:  # as dense_heads completes the map (complete_agents)
+            found = agents_at(voxel_centres(voxels), self.agents(inputs)[scenes], threshold)
+            fill = (found >= 0) & (label == FREE_LABEL) & ~clear
+            label = torch.where(fill, found, label)
+            probs = torch.where(fill[:, None], nn.functional.one_hot(found.clamp(min=0), probs.shape[1]).to(probs), probs)
+        return VoxelReadout(probs, label, agents_only(flow, label))
 
     # ------------------------------------------------------------------------------------------ text
 
@@ -604,7 +650,11 @@ class DrivePI(PreTrainedModel):
         known = all(key in scene_of[scene].plans for scene, key in zip(row_scenes, row_keys))
         row_plans = torch.stack([scene_of[scene].plans[key] for scene, key in zip(row_scenes, row_keys)]) \
             if known else None
-        batch_inputs = HeadInputs.concat([self.head_inputs(prefix) for prefix in scene_of])
+        kept = [self.head_inputs(prefix) for prefix in scene_of]
+        if self.config.agent_fill_threshold is not None:
+            for inputs in kept:
+                self.agents(inputs)  # decoded once per scene and kept with its maps, not once per join
+        batch_inputs = HeadInputs.concat(kept)
         hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise, attention_mask=mask,
                                           position_ids=positions, row_scene=row_scene,
                                           shared_prefix=share_prefixes(prefixes),

@@ -30,12 +30,20 @@ import torch
 from drivepi.clients.wire import CLASSES, NUM_WAYPOINTS, WAYPOINT_DT
 
 from . import prompts
+from .config import DrivePIConfig
 from .drivepi import DrivePI, PrefixState
 from .generation import SamplingParams
 from .grounding import RowFacts, head_answer_text, plan_action
 from .metrics import PlanningAccumulator, QAAccumulator, bev_obstacles_from_boxes
 from .metrics.consistency import lidar_consistency, near_returns
-from .metrics.objects import AGENT_COUNTS, agent_check, agent_percentages
+from .metrics.objects import (
+    AGENT_COUNTS,
+    OBJECT_COUNTS,
+    agent_check,
+    agent_percentages,
+    object_matches,
+    object_percentages,
+)
 from .metrics.ray import RayIoUAccumulator
 from .metrics.voxel import VoxelIoUAccumulator
 from .preprocess import preprocess
@@ -76,6 +84,14 @@ def future_obstacles(truth: GroundTruth) -> np.ndarray:
     return np.stack(maps)
 
 
+DEFAULT_OBJECT_THRESHOLD = 0.3  # the object head's centres counted as agents where the model names no threshold
+
+
+def object_threshold(config: DrivePIConfig) -> float:
+    """The score from which the object head's centres are agents (``config.object_threshold``, else 0.3)."""
+    return DEFAULT_OBJECT_THRESHOLD if config.object_threshold is None else config.object_threshold
+
+
 def held_out_scenes(config: EvalConfig) -> Iterator[tuple[int, object, GroundTruth]]:
     for index in range(config.num_scenes):
         seed = scene_seed(config.seed, index)
@@ -91,6 +107,7 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
     by_manoeuvre = {"turn": PlanningAccumulator(), "straight": PlanningAccumulator()}
     consistency: list[dict[str, float]] = []
     agent_counts: dict[str, float] = {}  # agent_check's counts, summed over the scenes
+    object_counts: dict[str, float] = {}  # object_matches' counts, with an object head
     # Status answers right or wrong by the asked voxel: free, or occupied with a LiDAR return within a voxel
     # of it or without (an object's far side or inside).
     status_by_kind: dict[str, list[bool]] = {kind: [] for kind in STATUS_KINDS}
@@ -106,6 +123,12 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         agents = agent_check(labels, truth.boxes, [CLASSES[i] for i in truth.box_labels], scene.lidar_points)
         for key in AGENT_COUNTS:
             agent_counts[key] = agent_counts.get(key, 0.0) + agents[key]
+        objects = model.objects(prefix)
+        if objects is not None:
+            found = object_matches(objects[0].float().cpu().numpy(), truth.boxes, truth.box_labels,
+                                   object_threshold(model.config))
+            for key in OBJECT_COUNTS:
+                object_counts[key] = object_counts.get(key, 0.0) + found[key]
         plan, obstacles = heads.trajectory[0, 0].float().cpu().numpy(), future_obstacles(truth)
         planning.update(plan, truth.trajectory, obstacles)
         by_manoeuvre["straight" if truth.command == "straight" else "turn"].update(plan, truth.trajectory, obstacles)
@@ -136,7 +159,8 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
                                                     "mIoU", "IoU_geo")},
                       **{k: v for k, v in occupancy.items() if k.startswith("AVE/")},
                       **{f"lidar_{k}": float(np.mean([c[k] for c in consistency])) for k in ("recall", "violation")},
-                      **{f"agents_{k}": v for k, v in agent_percentages(agent_counts).items()}},
+                      **{f"agents_{k}": v for k, v in agent_percentages(agent_counts).items()},
+                      **({f"objects_{k}": v for k, v in object_percentages(object_counts).items()} if object_counts else {})},
         "planning": {**planning.compute(), **{f"{name}/{key}": value for name, accumulator in by_manoeuvre.items()
                                               if accumulator.num_samples for key, value in accumulator.compute().items()
                                               if key in ("L2_avg", "Collision_avg", "num_samples")}},
@@ -198,6 +222,9 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
         f"returns found, {_cell(occ.get('agents_named'))} % of those named right; {_cell(occ.get('agents_phantoms'))} % "
         "of the drawn agents stand where no box is",
         "",
+        *([f"Agents as the object head finds them: {_cell(occ['objects_recall'])} % of the boxes found (a centre of "
+           f"their class within 2 m), {_cell(occ['objects_precision'])} % of the centres on a box; the count of each "
+           f"class right in {_cell(occ['objects_counts'])} % of the cases", ""] if "objects_recall" in occ else []),
         "mAVE by class (m/s): " + "; ".join(f"{key.removeprefix('AVE/')} {_cell(value, 2)}"
                                            for key, value in occ.items() if key.startswith("AVE/")),
         "",

@@ -45,6 +45,7 @@ from .projector import VoxelFeatureProjection, sincos_embedding
 from .world.dataengine import (
     ACTION_PHRASES,
     LAYOUT_PHRASES,
+    describe_detections,
     describe_layout,
     describe_occupancy,
     format_contents,
@@ -508,9 +509,12 @@ class SceneAccount:
     surroundings: str
 
 
-def describe_scene(labels: np.ndarray, flow: np.ndarray) -> SceneAccount:
-    """A caption's account of one scene as its occupancy [X, Y, Z] and flow [X, Y, Z, 2] maps show it."""
-    return SceneAccount(describe_layout(labels), format_contents(*describe_occupancy(labels, flow)))
+def describe_scene(labels: np.ndarray, flow: np.ndarray, objects: np.ndarray | None = None,
+                   threshold: float = 0.0) -> SceneAccount:
+    """A caption's account of one scene as its occupancy [X, Y, Z] and flow [X, Y, Z, 2] maps show it, its agents
+    the object head's centres ``objects`` [K, 4] scoring ``threshold`` or more when given (else the occupancy's groups)."""
+    contents = describe_occupancy(labels, flow) if objects is None else describe_detections(objects, labels, flow, threshold)
+    return SceneAccount(describe_layout(labels), format_contents(*contents))
 
 
 def head_answer_text(task: str, facts: RowFacts, action: int | None = None) -> str | None:

@@ -69,6 +69,7 @@ class HeadInputs:
     dense: torch.Tensor | None = None  # [B, C, X, Y]
     motion: torch.Tensor | None = None  # [B, C_b, X·s, Y·s], at the occupancy grid's resolution
     returns: torch.Tensor | None = None  # [B, C_b, X·s, Y·s]
+    agents: torch.Tensor | None = None  # [B, K, 9] the object head's decoded agents, once asked (DrivePI.agents)
 
     @property
     def voxel_features(self) -> torch.Tensor:
@@ -80,7 +81,7 @@ class HeadInputs:
         """Several scenes' inputs as one batch (the parts themselves when there is one)."""
         if len(parts) == 1:
             return parts[0]
-        return cls(*(None if getattr(parts[0], f.name) is None else torch.cat([getattr(p, f.name) for p in parts])
+        return cls(*(None if any(getattr(p, f.name) is None for p in parts) else torch.cat([getattr(p, f.name) for p in parts])
                      for f in fields(cls)))
 
 
@@ -92,6 +93,8 @@ class DenseTargets:
     flow: torch.Tensor | None  # float [B, X, Y, Z, 2] m/s
     steps: torch.Tensor | None  # float [B, 6, 2] per-step displacements
     draws: int = 1  # noise draws per scene for the action head's diffusion loss (its condition is computed once)
+    boxes: Sequence[torch.Tensor] | None = None  # per scene [M, 9] (x, y, z, l, w, h, yaw, vx, vy), the object head's
+    box_labels: Sequence[torch.Tensor] | None = None  # per scene [M], movable class indices
 
 
 class DenseHead(nn.Module):
@@ -443,3 +446,140 @@ class ActionDiffusionHead(DenseHead):
     def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
         """Per-step displacements → cumulative ego-frame waypoints (what the API returns)."""
         return raw.float().cumsum(dim=-2)
+
+
+class CentreHeatmap(nn.Conv2d):
+    """The object head's heatmap conv; its bias starts at a 10 % prior (CenterNet's), so the first steps are not
+    spent unlearning a 50 % score on every empty cell."""
+
+
+class ObjectHead(DenseHead):
+    """Agents as boxes from their centres in the bird's-eye view (CenterPoint's centre heatmap): for each movable
+    class a heatmap of agent centres, and at each centre its box (``losses.BOX_CODE``: the offset inside its cell,
+    z, the three sizes, the yaw), at F_out's resolution (0.8 m on the tiny preset).
+
+    It reads the dense neck's map and both LiDAR branch maps (pooled to that resolution): what the occupancy and
+    flow heads read, so it needs no features of its own. Occupancy says *where* agents are voxel by voxel, but
+    neighbours merge into one connected group, a group's class is a vote of its voxels, and an agent's far side,
+    which no LiDAR ray reaches, is often left free; a centre and a box per agent, trained on the boxes, is what
+    counting and naming agents needs (a caption's "Nearby" and "In the grid"), and what completes them
+    (:func:`complete_agents`).
+
+    ``forward`` gives [B, classes + BOX_CODE, X, Y] (heatmap logits, then the box code); ``decode`` the
+    ``max_objects`` strongest centres [B, K, 9] (``AGENT_FIELDS``), a peak being a cell that is its class's
+    maximum over its 3×3 neighbourhood.
+    """
+
+    dilations = (1, 2, 4)
+    max_objects = 64
+
+    def __init__(self, config: DrivePIConfig) -> None:
+        super().__init__()
+        c, self.classes = config.bev_channels, len(MOVABLE_CLASSES)
+        self.scale = config.upsample_factor
+        self.cell = VOXEL_SIZE * self.scale
+        branches = config.returns_channels * config.use_voxel_returns + config.motion_channels * bool(config.motion_time_bins)
+        # The maps it reads come at their own scales (the motion branch's at ~10× the neck's): each group of 16
+        # channels is normalised first, and every conv after.
+        self.input_norm = nn.GroupNorm((c + branches) // 16, c + branches)
+        self.stem = nn.Conv2d(c + branches, c, 3, padding=1)
+        self.stem_norm = nn.GroupNorm(8, c)
+        self.blocks = nn.ModuleList(nn.Conv2d(c, c, 3, padding=d, dilation=d) for d in self.dilations)
+        self.norms = nn.ModuleList(nn.GroupNorm(8, c) for _ in self.dilations)
+        self.heatmap = CentreHeatmap(c, self.classes, 1)
+        self.box = nn.Conv2d(c, losses.BOX_CODE, 1)
+
+    def maps(self, inputs: HeadInputs) -> torch.Tensor:
+        """What it reads, [B, C + C_b…, X, Y]: the neck's map and the LiDAR branch maps pooled to its cells."""
+        pooled = [F.avg_pool2d(m, self.scale) for m in (inputs.returns, inputs.motion) if m is not None]
+        return torch.cat([inputs.voxel_features, *pooled], dim=1)
+
+    def forward(self, inputs: HeadInputs) -> torch.Tensor:
+        return self.from_maps(self.maps(inputs))
+
+    def from_maps(self, maps: torch.Tensor) -> torch.Tensor:
+        x = F.silu(self.stem_norm(self.stem(self.input_norm(maps))))
+        for block, norm in zip(self.blocks, self.norms):
+            x = x + F.silu(norm(block(x)))
+        return torch.cat([self.heatmap(x), self.box(x)], dim=1)
+
+    def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
+        """The centre heatmap's focal loss and the box code's L1 at the true centres ("objects/…"), summed as "objects"."""
+        if targets.boxes is None:
+            return {}
+        raw = self(inputs)
+        heat, code = raw[:, : self.classes], raw[:, self.classes :]
+        wanted, picked, truth = [], [], []
+        for scene, (boxes, labels) in enumerate(zip(targets.boxes, targets.box_labels)):
+            heatmap, centres, box_code = losses.centre_targets(boxes, labels, tuple(heat.shape[1:]), RANGE_MIN[:2], self.cell)
+            wanted.append(heatmap)
+            picked.append(code[scene, :, centres[:, 1], centres[:, 2]].T)
+            truth.append(box_code)
+        focal = losses.centre_focal_loss(heat, torch.stack(wanted))
+        picked_code = torch.cat(picked)
+        l1 = (picked_code - torch.cat(truth)).abs().mean() if len(picked_code) else losses._zero(code)
+        return {"objects": focal + l1, "objects/heatmap": focal, "objects/box": l1}
+
+    def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
+        scores = torch.sigmoid(raw[:, : self.classes].float())
+        peaks = scores * (scores == F.max_pool2d(scores, 3, stride=1, padding=1))  # (B, C, X, Y)
+        b, c, nx, ny = peaks.shape
+        score, index = peaks.flatten(1).topk(min(self.max_objects, c * nx * ny), dim=1)  # (B, K)
+        label, cell = index // (nx * ny), index % (nx * ny)
+        code = raw[:, self.classes :].float().flatten(2).gather(2, cell[:, None].expand(-1, losses.BOX_CODE, -1))
+        x = RANGE_MIN[0] + (cell // ny + code[:, 0]) * self.cell
+        y = RANGE_MIN[1] + (cell % ny + code[:, 1]) * self.cell
+        sizes = code[:, 3:6].clamp(max=4.0).exp()  # (B, 3, K): ≤ 55 m, so a wild code cannot fill the grid
+        yaw = torch.atan2(code[:, 6], code[:, 7])
+        return torch.stack([x, y, label.float(), score, code[:, 2], *sizes.unbind(1), yaw], dim=-1)  # (B, K, 9)
+
+
+AGENT_FIELDS = ("x", "y", "class", "score", "z", "length", "width", "height", "yaw")  # ObjectHead.decode's columns
+
+
+def agents_at(points: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:
+    """The class of the strongest agent box holding each of ``points`` [N, 3] (metres), among ``agents`` [N, K, 9]
+    (each point's scene's, ``ObjectHead.decode``) scoring ``threshold`` or more; −1 where none holds it."""
+    offset = points[:, None, :] - agents[..., [0, 1, 4]]  # (N, K, 3)
+    cos, sin = agents[..., 8].cos(), agents[..., 8].sin()
+    along, across = offset[..., 0] * cos + offset[..., 1] * sin, -offset[..., 0] * sin + offset[..., 1] * cos
+    inside = ((along.abs() <= agents[..., 5] / 2) & (across.abs() <= agents[..., 6] / 2)
+              & (offset[..., 2].abs() <= agents[..., 7] / 2) & (agents[..., 3] >= threshold))
+    score = torch.where(inside, agents[..., 3], torch.full_like(agents[..., 3], -1.0))
+    best = score.argmax(dim=1)
+    label = agents[torch.arange(len(points), device=points.device), best, 2].long()
+    return torch.where(inside.any(dim=1), label, torch.full_like(label, -1))
+
+
+def voxel_centres(voxels: torch.Tensor) -> torch.Tensor:
+    """Metres [N, 3] of voxel indices [N, 3]."""
+    return torch.tensor(RANGE_MIN, device=voxels.device) + VOXEL_SIZE * (voxels.float() + 0.5)
+
+
+def complete_agents(labels: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Occupancy labels [B, X, Y, Z] with the free voxels inside each agent box (``agents`` [B, K, 9] scoring
+    ``threshold`` or more) given that agent's class, outside the ego's clearance: an agent's far side and inside,
+    which no LiDAR ray reaches, are the occupancy head's likeliest misses. Equal to :func:`agents_at` voxel by
+    voxel (tested), which the answers about one voxel use."""
+    labels = labels.clone()
+    grid = torch.tensor(labels.shape[1:], device=labels.device)
+    for scene in range(labels.shape[0]):
+        boxes = agents[scene, agents[scene, :, 3] >= threshold]
+        if not len(boxes):
+            continue
+        reach = torch.stack([boxes[:, 5:7].norm(dim=1) / 2, boxes[:, 5:7].norm(dim=1) / 2, boxes[:, 7] / 2], dim=1)
+        centre = boxes[:, [0, 1, 4]]
+        low = ((centre - reach - torch.tensor(RANGE_MIN, device=labels.device)) / VOXEL_SIZE).floor().long()
+        high = ((centre + reach - torch.tensor(RANGE_MIN, device=labels.device)) / VOXEL_SIZE).floor().long()
+        low, high = low.clamp(min=0), torch.minimum(high, grid - 1)
+        candidates = [torch.cartesian_prod(*(torch.arange(int(a), int(b) + 1, device=labels.device) for a, b in zip(lo, hi)))
+                      for lo, hi in zip(low, high) if (hi >= lo).all()]
+        if not candidates:
+            continue
+        voxels = torch.unique(torch.cat(candidates).reshape(-1, 3), dim=0)
+        voxels = voxels[~in_ego_clearance(voxels, tuple(labels.shape[1:]))]
+        found = agents_at(voxel_centres(voxels), boxes[None].expand(len(voxels), -1, -1), threshold)
+        current = labels[scene][tuple(voxels.T)]
+        fill = (found >= 0) & (current == FREE_LABEL)
+        labels[scene][tuple(voxels[fill].T)] = found[fill].to(labels.dtype)
+    return labels

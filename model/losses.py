@@ -22,7 +22,7 @@ from drivepi.clients.wire import FREE_LABEL
 
 OCC_IGNORE_INDEX = 255
 LM_IGNORE_INDEX = -100
-TOTAL_TERMS = ("lm", "occ", "flow", "action", "ground")
+TOTAL_TERMS = ("lm", "occ", "flow", "action", "ground", "objects")
 _EPS = 1e-7
 
 
@@ -368,3 +368,57 @@ def total_loss(terms: dict[str, Tensor], weights: dict[str, float] | None = None
     if not present:
         raise ValueError(f"no loss term to sum; expected some of {list(TOTAL_TERMS)}, got {sorted(terms)}")
     return torch.stack([lambdas[name] * terms[name].float() for name in present]).sum()
+
+
+# --- agent centres (heads.ObjectHead) ---------------------------------------------------------------
+
+
+def gaussian_radius(length: Tensor, width: Tensor, min_overlap: float = 0.1) -> Tensor:
+    """CornerNet's radius (cells) within which a corner shifted by it still gives a box of IoU ≥ ``min_overlap``
+    with the true one: the smallest root of its three cases (both corners inside, outside, one each)."""
+    total, area = length + width, length * width
+    r1 = (total + torch.sqrt(total**2 - 4 * area * (1 - min_overlap) / (1 + min_overlap))) / 2
+    r2 = (2 * total + torch.sqrt(4 * total**2 - 16 * (1 - min_overlap) * area)) / 8
+    b3 = -2 * min_overlap * total
+    r3 = (b3 + torch.sqrt(b3**2 - 16 * min_overlap * (min_overlap - 1) * area)) / (8 * min_overlap)
+    return torch.minimum(torch.minimum(r1, r2), r3)
+
+
+BOX_CODE = 8  # a centre's regression: offset in its cell (2), z, log length, log width, log height, sin and cos of yaw
+
+
+def centre_targets(boxes: Tensor, labels: Tensor, shape: tuple[int, int, int], origin: tuple[float, float],
+                   cell: float, min_radius: int = 1) -> tuple[Tensor, Tensor, Tensor]:
+    """One scene's centre-heatmap targets (CenterNet/CenterPoint): ``boxes`` [M, ≥7] (x, y, z, length, width,
+    height, yaw, …: ego frame, metres) of ``labels`` [M] → (heatmap [C, X, Y] with a Gaussian of each box's size
+    peaking at 1 on its centre cell, the centres' cells [N, 3] (class, i, j) of the N boxes inside the map, and
+    their regression targets [N, BOX_CODE]: the offset inside the cell in [0, 1), z, the log of the three sizes,
+    sin and cos of the yaw)."""
+    classes, nx, ny = shape
+    heatmap = torch.zeros(shape, dtype=torch.float32, device=boxes.device)
+    at = (boxes[:, :2].float() - boxes.new_tensor(origin)) / cell  # (M, 2) in cells
+    cells = at.floor().long()
+    inside = (cells[:, 0] >= 0) & (cells[:, 0] < nx) & (cells[:, 1] >= 0) & (cells[:, 1] < ny) & (labels < classes)
+    at, cells, labels, boxes = at[inside], cells[inside], labels[inside].long(), boxes[inside].float()
+    sizes = boxes[:, 3:5] / cell
+    radii = gaussian_radius(sizes[:, 0], sizes[:, 1]).floor().long().clamp(min=min_radius)
+    for (i, j), label, radius in zip(cells.tolist(), labels.tolist(), radii.tolist()):
+        sigma = (2 * radius + 1) / 6
+        offsets = torch.arange(-radius, radius + 1, device=boxes.device)
+        bump = torch.exp(-(offsets[:, None] ** 2 + offsets[None, :] ** 2) / (2 * sigma**2))
+        rows, cols = slice(max(i - radius, 0), min(i + radius + 1, nx)), slice(max(j - radius, 0), min(j + radius + 1, ny))
+        piece = bump[rows.start - i + radius : rows.stop - i + radius, cols.start - j + radius : cols.stop - j + radius]
+        heatmap[label, rows, cols] = torch.maximum(heatmap[label, rows, cols], piece)
+    code = torch.cat([at - cells, boxes[:, 2:3], boxes[:, 3:6].clamp(min=1e-3).log(),
+                      boxes[:, 6:7].sin(), boxes[:, 6:7].cos()], dim=1)
+    return heatmap, torch.cat([labels[:, None], cells], dim=1), code
+
+
+def centre_focal_loss(logits: Tensor, heatmap: Tensor, alpha: float = 2.0, beta: float = 4.0) -> Tensor:
+    """CenterNet's penalty-reduced focal loss of heatmap ``logits`` against Gaussian ``heatmap`` targets (same
+    shape), summed and divided by the number of peaks (at least 1)."""
+    prob = torch.sigmoid(logits.float()).clamp(_EPS, 1 - _EPS)
+    peak = heatmap >= 1
+    positive = ((1 - prob) ** alpha * _neg_log(prob))[peak].sum()
+    negative = ((1 - heatmap) ** beta * prob**alpha * _neg_log(1 - prob))[~peak].sum()
+    return (positive + negative) / peak.sum().clamp(min=1)

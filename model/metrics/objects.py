@@ -90,3 +90,42 @@ def agent_percentages(counts: dict[str, float]) -> dict[str, float]:
 
     return {"found": share("found_boxes", "boxes"), "named": share("named_boxes", "found_boxes"),
             "phantoms": share("phantom_agents", "agents_drawn")}
+
+
+OBJECT_MATCH_DISTANCE = 2.0  # m between a found centre and its box's, as a caption's stated distance may be off
+OBJECT_COUNTS = ("object_boxes", "objects_found", "objects_matched", "count_classes", "counts_right")
+
+
+def object_matches(objects: np.ndarray, boxes: np.ndarray, box_labels: np.ndarray, threshold: float,
+                   max_distance: float = OBJECT_MATCH_DISTANCE) -> dict[str, float]:
+    """How an object head's centres ``objects`` [K, ≥4] (x, y, class, score, …; those scoring ``threshold`` or more)
+    stand against the agent boxes [M, ≥2] of classes ``box_labels`` [M]: each, strongest first, takes the nearest
+    free box of its class within ``max_distance`` (CenterPoint-style matching by centre distance).
+
+    Returns the counts (boxes, centres found, matched, classes present in either, classes counted right), which
+    add up over scenes; :func:`object_percentages` gives recall, precision and counts right (%).
+    """
+    found = objects[objects[:, 3] >= threshold, :4]
+    found = found[np.argsort(-found[:, 3], kind="stable")]
+    free = np.ones(len(boxes), dtype=bool)
+    matched = 0
+    for x, y, label, _ in found:
+        distance = np.hypot(boxes[:, 0] - x, boxes[:, 1] - y) if len(boxes) else np.zeros(0)
+        candidates = np.flatnonzero(free & (box_labels == int(label)) & (distance <= max_distance))
+        if len(candidates):
+            free[candidates[np.argmin(distance[candidates])]] = False
+            matched += 1
+    stated = np.bincount(found[:, 2].astype(int), minlength=len(MOVABLE_CLASSES))
+    true = np.bincount(np.asarray(box_labels, dtype=int), minlength=len(MOVABLE_CLASSES))
+    present = (stated > 0) | (true > 0)
+    return {"object_boxes": float(len(boxes)), "objects_found": float(len(found)), "objects_matched": float(matched),
+            "count_classes": float(present.sum()), "counts_right": float((stated == true)[present].sum())}
+
+
+def object_percentages(counts: dict[str, float]) -> dict[str, float]:
+    """recall / precision / counts (%) from :func:`object_matches`' counts (summed over scenes for a dataset)."""
+    def share(part: str, whole: str) -> float:
+        return float(counts.get(part, 0)) / counts[whole] * 100 if counts.get(whole) else float("nan")
+
+    return {"recall": share("objects_matched", "object_boxes"), "precision": share("objects_matched", "objects_found"),
+            "counts": share("counts_right", "count_classes")}

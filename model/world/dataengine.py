@@ -221,6 +221,33 @@ def describe_occupancy(labels: np.ndarray, flow: np.ndarray, radius: float = 30.
             bool((labels == CLASSES.index("traffic_cone")).any()), bool((labels == CLASSES.index("barrier")).any()))
 
 
+def describe_detections(detections: np.ndarray, labels: np.ndarray, flow: np.ndarray, threshold: float,
+                        radius: float = 30.0, max_objects: int = 8) -> tuple[tuple[CaptionObject, ...], dict[str, int], bool, bool]:
+    """What a caption says about the surroundings from an object head's agent centres, with the occupancy grid
+    and its flow: as :func:`describe_occupancy`, but each agent is a detected centre (``detections`` [K, ≥4]:
+    x, y in metres, class, score, …; those scoring ``threshold`` or more), moving at the median flow speed of the
+    movable voxels in the 1.2 m column around it (standing still where the grid holds none)."""
+    kept = detections[detections[:, 3] >= threshold, :4]
+    movable = labels < len(MOVABLE_CLASSES)
+    speeds = np.linalg.norm(flow.astype(np.float64), axis=-1)
+    found: list[tuple[float, CaptionObject]] = []
+    counts: dict[str, int] = {}
+    for x, y, label, _ in kept:
+        name = MOVABLE_CLASSES[int(label)]
+        counts[name] = counts.get(name, 0) + 1
+        distance = float(np.hypot(x, y))
+        if distance <= radius:
+            i, j = (int((value - low) / VOXEL_SIZE) for value, low in ((x, RANGE_MIN[0]), (y, RANGE_MIN[1])))
+            window = (slice(max(i - 1, 0), i + 2), slice(max(j - 1, 0), j + 2))
+            near = speeds[window][movable[window]]
+            speed = float(np.median(near)) if len(near) else 0.0
+            found.append((distance, CaptionObject(name, round(distance, 1), _direction(x, y), _speed(speed))))
+    found.sort(key=lambda item: item[0])
+    ordered = {name: counts[name] for name in MOVABLE_CLASSES if name in counts}
+    return (tuple(item for _, item in found[:max_objects]), ordered,
+            bool((labels == CLASSES.index("traffic_cone")).any()), bool((labels == CLASSES.index("barrier")).any()))
+
+
 # Reading a layout off a grid: a cross road shows as road reaching at least ARM_LENGTH beyond the main road's
 # band (its longest unbroken stretch), every metre of it holding ARM_MIN_AREA of road (a kerb's rounded
 # corner reaches only its 3–7 m radius). Chosen on the training world's true grids (95 % right there; the

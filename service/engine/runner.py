@@ -13,7 +13,7 @@ import torch
 
 from drivepi.model.drivepi import DrivePI, PrefixState
 from drivepi.model.generation import plan_seed
-from drivepi.model.grounding import RowFacts, SceneAccount, describe_scene
+from drivepi.model.grounding import RowFacts, SceneAccount
 from drivepi.model.preprocess import SceneBatch
 
 from .kv import RunningKV
@@ -41,8 +41,8 @@ class ModelRunner:
         prefix = PrefixState.concat([item.prefix for item in items])
         labels, flow = self.model.dense_heads(prefix)
         labels_np, flow_np = labels.cpu().numpy(), flow.cpu().numpy()
-        return [(labels_np[i], flow_np[i].astype(np.float16), describe_scene(labels_np[i], flow_np[i]))
-                for i in range(len(items))]
+        accounts = self.model.scene_accounts(prefix, labels_np, flow_np)
+        return [(labels_np[i], flow_np[i].astype(np.float16), accounts[i]) for i in range(len(items))]
 
     @torch.inference_mode()
     def plan(self, item: TrajectoryItem) -> np.ndarray:

@@ -268,3 +268,28 @@ def test_a_served_text_forward_multiplies_by_the_merged_adapter_weight():
     torch.testing.assert_close(moved, (linear(x) + delta(x)).detach(), atol=1e-5, rtol=1e-5)  # off + the new delta
     with torch.inference_mode():
         torch.testing.assert_close(linear(x), torch.nn.functional.linear(x, linear.weight, linear.bias))  # off: the base
+
+
+def test_completed_agents_read_the_same_at_a_few_voxels_as_in_the_whole_map(scenes):
+    """With agent completion on, the status and class answers' voxels (read_voxels) say what the occupancy route's
+    completed map says there, for every voxel of the agents the object head finds."""
+    from drivepi.model.checkpoint import load_model
+    from drivepi.model.preprocess import preprocess
+
+    model = load_model(DEFAULT_DIR, use_object_head=True, agent_fill_threshold=0.0).eval()
+    with torch.no_grad():
+        torch.nn.init.constant_(model.heads["objects"].box.bias, 0.0)
+        model.heads["objects"].box.bias[3:6] = torch.tensor([1.6, 0.7, 0.5])  # untrained: 5 × 2 × 1.6 m boxes
+    prefix = model.encode(preprocess(scenes[:2], model.config))
+    unfilled = load_model(DEFAULT_DIR).eval().dense_heads(prefix)[0]
+    labels, flow = model.dense_heads(prefix)
+    changed = torch.argwhere(labels != unfilled)
+    assert len(changed) > 100 and (unfilled[tuple(changed.T)] == FREE_LABEL).all()  # only free voxels were filled
+    picked = changed[torch.randperm(len(changed), generator=torch.Generator().manual_seed(0))[:200]]
+    voxels = torch.cat([picked[:, 1:], torch.tensor(VOXELS)])
+    scenes_of = torch.cat([picked[:, 0], torch.tensor([0, 1] * (len(VOXELS) // 2))])
+    readout = model.read_voxels(model.head_inputs(prefix), scenes_of, voxels)
+    index = (scenes_of, *voxels.T)
+    assert torch.equal(readout.label.to(torch.uint8), labels[index])
+    assert torch.allclose(readout.flow, flow[index], atol=1e-5)
+    assert (readout.probs[: len(picked)].argmax(dim=1) == readout.label[: len(picked)]).all()

@@ -298,3 +298,33 @@ def test_total_loss_weights_skips_and_rejects_unknown() -> None:
         total_loss(terms, {"llm": 1.0})
     with pytest.raises(ValueError, match="no loss term"):
         total_loss({"focal": torch.tensor(1.0)})
+
+
+def test_centre_targets_peak_at_each_agent_and_its_offset_inside_the_cell() -> None:
+    from drivepi.model.losses import centre_targets
+
+    boxes = torch.tensor([[2.0, -3.5, 0.8, 4.5, 1.9, 1.7, 0.5, 0.0, 0.0],   # a car
+                          [-10.3, 7.9, 0.9, 0.7, 0.7, 1.8, -2.0, 0.0, 0.0],  # a pedestrian
+                          [90.0, 0.0, 0.8, 4.5, 1.9, 1.7, 0.0, 0.0, 0.0]])  # beyond the map: left out
+    heatmap, centres, code = centre_targets(boxes, torch.tensor([0, 7, 0]), (8, 100, 100), (-40.0, -40.0), 0.8)
+    assert centres.tolist() == [[0, 52, 45], [7, 37, 59]]
+    assert torch.allclose(code[:, :2], torch.tensor([[0.5, 0.625], [0.125, 0.875]]), atol=1e-5)  # offset in the cell
+    assert torch.allclose(code[:, 3:6].exp(), boxes[:2, 3:6]) and torch.allclose(code[:, 2], boxes[:2, 2])
+    assert torch.allclose(torch.atan2(code[:, 6], code[:, 7]), boxes[:2, 6])
+    assert heatmap[0, 52, 45] == 1 and heatmap[7, 37, 59] == 1 and int((heatmap == 1).sum()) == 2
+    assert heatmap[0].sum() > heatmap[7].sum() > 1  # the bigger agent spreads wider; neighbours are below 1
+    assert heatmap[1:7].sum() == 0
+
+
+def test_centre_focal_loss_rewards_the_true_peaks_and_stays_finite() -> None:
+    from drivepi.model.losses import centre_focal_loss
+
+    target = torch.zeros(1, 2, 6, 6)
+    target[0, 1, 2, 3] = 1.0
+    target[0, 1, 2, 2] = 0.6
+    right = torch.full_like(target, -8.0)
+    right[0, 1, 2, 3] = 8.0
+    wrong = torch.full_like(target, -8.0)
+    wrong[0, 0, 4, 4] = 8.0
+    assert centre_focal_loss(right, target) < 0.01 < centre_focal_loss(wrong, target)
+    assert torch.isfinite(centre_focal_loss(torch.full_like(target, 50.0), torch.zeros_like(target)))

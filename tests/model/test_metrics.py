@@ -420,3 +420,21 @@ def test_near_returns_marks_the_voxels_the_lidar_touched_and_their_neighbours() 
     near = near_returns(points)
     assert near.sum() == 27 and near[119:122, 79:82, 4:7].all()
     assert near_returns(np.zeros((0, 5))).sum() == 0
+
+
+def test_object_matches_counts_each_box_once_by_class_and_distance() -> None:
+    from drivepi.model.metrics.objects import object_matches, object_percentages
+
+    boxes = np.array([[10.0, 0.0], [13.0, 0.0], [-5.0, 5.0]])
+    box_labels = np.array([0, 0, 7])  # two cars, a pedestrian
+    objects = np.array([[10.5, 0.0, 0, 0.9],   # the first car
+                        [10.0, 0.4, 0, 0.8],   # the same car again: no second box within 2 m
+                        [-5.0, 5.5, 1, 0.7],   # a truck where the pedestrian is: wrong class
+                        [30.0, 0.0, 0, 0.1]])  # below the threshold: not stated
+    found = object_matches(objects, boxes, box_labels, threshold=0.3)
+    assert found == {"object_boxes": 3.0, "objects_found": 3.0, "objects_matched": 1.0, "count_classes": 3.0,
+                     "counts_right": 1.0}  # cars 2 = 2; trucks 1 ≠ 0, pedestrians 0 ≠ 1
+    shares = object_percentages(found)
+    assert shares["recall"] == pytest.approx(100 / 3) and shares["precision"] == pytest.approx(100 / 3)
+    perfect = object_matches(np.array([[*b, c, 1.0] for b, c in zip(boxes, box_labels)]), boxes, box_labels, 0.3)
+    assert object_percentages(perfect) == {"recall": 100.0, "precision": 100.0, "counts": 100.0}

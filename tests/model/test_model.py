@@ -61,6 +61,46 @@ def test_head_outputs(model, prefix):
     assert torch.isfinite(heads.trajectory).all()
 
 
+def test_the_object_head_decodes_its_peaks_to_agent_boxes_where_the_heatmap_puts_them():
+    from drivepi.model.heads import ObjectHead
+
+    head = ObjectHead(DrivePIConfig.from_preset("tiny"))
+    raw = torch.full((1, 16, 100, 100), -9.0)
+    raw[:, 8:10] = 0.25  # every centre a quarter cell in
+    raw[:, 10] = 0.8  # z
+    raw[:, 11:14] = torch.tensor([4.5, 1.9, 1.6]).log()[:, None, None]
+    raw[:, 14], raw[:, 15] = 1.0, 0.0  # yaw π/2
+    raw[0, 0, 52, 45], raw[0, 0, 52, 46] = 3.0, 1.0  # a car's peak and its weaker neighbour (not a peak)
+    raw[0, 7, 37, 59] = 2.0  # a pedestrian
+    found = head.decode(raw)
+    assert found.shape == (1, ObjectHead.max_objects, 9)
+    strong = found[0, found[0, :, 3] > 0.5]
+    assert strong[:, 2].tolist() == [0.0, 7.0]
+    assert torch.allclose(strong[:, :2], torch.tensor([[1.8, -3.8], [-10.2, 7.4]]), atol=1e-5)
+    assert torch.allclose(strong[0, 4:], torch.tensor([0.8, 4.5, 1.9, 1.6, torch.pi / 2]), atol=1e-5)
+    assert (found[0, 2:, 3] < 0.01).all()
+
+
+def test_agent_boxes_complete_the_free_voxels_they_hold_as_the_answers_about_one_voxel_read_them():
+    from drivepi.model.heads import agents_at, complete_agents, voxel_centres
+
+    labels = torch.full((1, *GRID_SHAPE), FREE_LABEL, dtype=torch.uint8)
+    labels[0, 110:112, 95:100, 2:5] = 0  # a car's near side, as the LiDAR saw it
+    labels[0, 110:122, 95:100, 0] = 10  # the road under it stays road
+    # A car 4–8.8 m ahead along x (x, y, class, score, z, length, width, height, yaw), and a weak box elsewhere.
+    agents = torch.tensor([[[6.4, -1.0, 0.0, 0.9, 0.6, 4.8, 2.0, 1.6, 0.0],
+                            [6.4, 9.0, 1.0, 0.2, 0.6, 4.8, 2.0, 1.6, 0.0]]])
+    filled = complete_agents(labels, agents, threshold=0.5)
+    assert (filled[0, 110:112, 95:100, 2:5] == 0).all() and (filled[0, 110:122, 95:100, 0] == 10).all()
+    assert (filled[0, 113:120, 96:99, 2:4] == 0).all()  # the far side, which no ray reached, is now car
+    assert (filled[0, 100:108] == labels[0, 100:108]).all() and (filled[0, :, 115:] == FREE_LABEL).all()
+    voxels = torch.cartesian_prod(torch.arange(105, 130), torch.arange(90, 105), torch.arange(0, 6))
+    at = agents_at(voxel_centres(voxels), agents[0][None].expand(len(voxels), -1, -1), 0.5)
+    expected = torch.where(labels[0][tuple(voxels.T)] == FREE_LABEL, at, labels[0][tuple(voxels.T)].long())
+    expected = torch.where(expected < 0, FREE_LABEL, expected)
+    assert torch.equal(filled[0][tuple(voxels.T)].long(), expected)  # one voxel at a time, the same map
+
+
 def test_forward_output_and_loss_terms(model, scenes):
     batch = preprocess(scenes[:1], model.config)
     with torch.no_grad():

@@ -350,8 +350,10 @@ def test_the_heads_stage_trains_the_dense_heads_alone_from_the_stored_truth(pref
 
     prefix_cache.build_truth(seed=1, count=2, workers=0)
     labels, flow = prefix_cache.load_truth(1)
-    truth_labels, truth_flow = world_truth(1, 1)
+    truth_labels, truth_flow, truth_boxes, truth_classes = world_truth(1, 1)
     assert torch.equal(labels, truth_labels) and torch.equal(flow, truth_flow)  # round-trips, flow stored sparse
+    boxes, classes = prefix_cache.load_boxes(1)
+    assert torch.equal(boxes, truth_boxes) and torch.equal(classes, truth_classes) and len(boxes)
     model = load_model(small_checkpoint).train()
     assert model.dense_neck is not None
     flow_only = {id(p) for p in trainable_parameters(model, "heads", ["flow"])}
@@ -370,3 +372,30 @@ def test_the_heads_stage_trains_the_dense_heads_alone_from_the_stored_truth(pref
     assert torch.equal(before.trajectory, after.trajectory)  # the planner reads F_out, which did not change
     with pytest.raises(ValueError, match="heads_parts"):
         TrainConfig(heads_parts=["lidar"])
+    with pytest.raises(ValueError, match="use_object_head"):
+        trainable_parameters(model, "heads", ["objects"])
+
+
+def test_the_heads_stage_trains_an_object_head_on_the_stored_boxes_alone(prefix_cache, small_checkpoint):
+    from drivepi.model.heads import DenseTargets
+
+    prefix_cache.build_truth(seed=1, count=2, workers=0, boxes=True)
+    model = load_model(small_checkpoint, use_object_head=True).train()
+    optimizer = torch.optim.AdamW(trainable_parameters(model, "heads", ["objects"]), lr=3e-3)
+    state = prefix_cache.load(1, torch.device("cpu"))
+    labels, flow = prefix_cache.load_truth(1)
+    boxes, classes = prefix_cache.load_boxes(1)
+    targets = DenseTargets(labels[None], flow[None], None, boxes=[boxes], box_labels=[classes])
+    before = model.run_heads(state, seed=0)
+    history = []
+    for _ in range(5):
+        terms = model(state, targets=targets, loss_heads=["objects"]).losses
+        assert set(terms) == {"objects", "objects/heatmap", "objects/box"}
+        optimizer.zero_grad()
+        terms["objects"].backward()
+        optimizer.step()
+        history.append(terms["objects"].item())
+    assert history[-1] < history[0]
+    assert has_grad(model.heads["objects"]) and not has_grad(model.heads["occupancy"]) and not has_grad(model.dense_neck)
+    after = model.run_heads(state, seed=0)
+    assert torch.equal(before.occupancy, after.occupancy) and torch.equal(before.flow, after.flow)

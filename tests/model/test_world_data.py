@@ -221,3 +221,23 @@ def test_pictures(truths):
     sheet = contact_sheet(scene)
     assert sheet.shape == (384, 1056, 3)
     assert CLASS_COLORS.shape == (17, 3) and CLASS_COLORS.dtype == np.uint8
+
+
+def test_a_caption_from_agent_centres_counts_neighbours_apart_and_reads_their_flow():
+    """Two cars parked bumper to bumper make one group of the occupancy but two centres of the object head:
+    the caption counts two, and a moving walker's speed comes from the flow at its centre."""
+    from drivepi.model.world.dataengine import describe_detections
+
+    labels = np.full(wire.GRID_SHAPE, FREE_LABEL, dtype=np.uint8)
+    flow = np.zeros((*wire.GRID_SHAPE, 2), dtype=np.float32)
+    car, walker = wire.CLASSES.index("car"), wire.CLASSES.index("pedestrian")
+    labels[110:132, 95:100, 2:5] = car  # 8.8 m of car along x: two cars touching
+    labels[100:102, 120:122, 2:6] = walker  # 8 m to the left
+    flow[100:102, 120:122, 2:6] = (1.2, 0.0)
+    detections = np.array([[6.4, -0.9, car, 0.9], [10.8, -0.9, car, 0.7], [0.4, 8.4, walker, 0.8],
+                           [20.0, 20.0, car, 0.1]], dtype=np.float32)  # the last scores below the threshold
+    objects, counts, cones, barriers = describe_detections(detections, labels, flow, threshold=0.3)
+    assert counts == {"car": 2, "pedestrian": 1} and not cones and not barriers
+    assert [o.name for o in objects] == ["car", "pedestrian", "car"]  # nearest first
+    assert objects[0].speed == 0.0 and objects[1].speed == 1.2 and objects[1].direction == "left"
+    assert describe_occupancy(labels, flow)[1] == {"car": 1, "pedestrian": 1}  # the groups merge them
