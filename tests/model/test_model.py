@@ -113,6 +113,10 @@ def test_forward_output_and_loss_terms(model, scenes):
         inputs = HeadInputs(out.features, batch.ego, batch.ego_mask, batch.command, dense,
                             **model.lidar_maps(model.lidar_images(batch)))
         labels = model.heads["occupancy"].decode(model.heads["occupancy"](inputs), inputs)
+        if model.config.agent_fill_threshold is not None:  # the route completes the agents the object head finds
+            from drivepi.model.heads import complete_agents
+
+            labels = complete_agents(labels, model.agents(inputs), model.config.agent_fill_threshold)
         assert torch.equal(labels, model.dense_heads(encode(model, scenes[:1]))[0])
         targets = DenseTargets(labels.long(), torch.zeros(1, *GRID_SHAPE, 2), torch.zeros(1, 6, 2))
         terms = model(batch, targets=targets).losses

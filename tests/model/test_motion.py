@@ -59,7 +59,8 @@ def test_without_history_keeps_the_newest_bin_of_the_chosen_scenes():
 
 
 def test_heads_given_branches_start_as_they_were_and_their_voxels_read_as_the_map(tmp_path, scenes):
-    before = load_model(DEFAULT_DIR, motion_time_bins=0, use_voxel_returns=False)  # a checkpoint without branches
+    # A checkpoint without branches (nor the object head, which reads their maps).
+    before = load_model(DEFAULT_DIR, motion_time_bins=0, use_voxel_returns=False, use_object_head=False)
     before.save_pretrained(tmp_path)
     net = load_model(tmp_path, motion_time_bins=5, use_voxel_returns=True)
     batch = preprocess(scenes[:2], net.config)
