@@ -491,6 +491,11 @@ class AnswerWriter:
         else:
             piece = " " + self.account().surroundings.removeprefix(NEARBY_CUE).lstrip()
         self.pending.extend(self.tokenizer(piece, add_special_tokens=False).input_ids)
+        if cue == NEARBY_CUE:
+            # A caption ends with its surroundings, as the data engine writes it: the turn closes there. Left
+            # open, the tiny LM wrote a second "In the grid: 1 cars, 1 trucks, 1 trucks, …" and "Traffic cones
+            # and barriers are on the road." after the heads' own, and a caption's facts read both.
+            self.pending.append(self.tokenizer.convert_tokens_to_ids(prompts.IM_END))
 
     def account(self) -> SceneAccount:
         """The dense heads' account of the scene, asked of ``describe`` once."""

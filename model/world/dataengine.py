@@ -182,6 +182,19 @@ def format_contents(objects: tuple[CaptionObject, ...], counts: dict[str, int], 
     return " ".join(sentences)
 
 
+# Barrier voxels a grid must hold for a caption to say barriers are on the road: one short segment's worth
+# (2 m × 0.4 m × 1 m is 12–20 voxels). A predicted grid holds stray ones: on 30 tuning-world scenes (seed 2000)
+# the shipped model drew 3–22 barrier voxels in 9 of the 13 scenes without any, and 8 or more (all but one
+# 21 or more) in every scene with some; at 20 the caption was right in 90 % of them, against 70 % at 1.
+BARRIER_MIN_VOXELS = 20
+
+
+def static_hazards(labels: np.ndarray) -> tuple[bool, bool]:
+    """Whether a caption says traffic cones, and barriers, are on the road, from an occupancy grid."""
+    return (bool((labels == CLASSES.index("traffic_cone")).any()),
+            int((labels == CLASSES.index("barrier")).sum()) >= BARRIER_MIN_VOXELS)
+
+
 def describe_occupancy(labels: np.ndarray, flow: np.ndarray, radius: float = 30.0, max_objects: int = 8,
                        min_cells: int = 3) -> tuple[tuple[CaptionObject, ...], dict[str, int], bool, bool]:
     """What a caption says about the surroundings, read from an occupancy grid and its flow instead of boxes.
@@ -218,7 +231,7 @@ def describe_occupancy(labels: np.ndarray, flow: np.ndarray, radius: float = 30.
     found.sort(key=lambda item: item[0])
     ordered = {name: counts[name] for name in MOVABLE_CLASSES if name in counts}  # as the box captions list them
     return (tuple(item for _, item in found[:max_objects]), ordered,
-            bool((labels == CLASSES.index("traffic_cone")).any()), bool((labels == CLASSES.index("barrier")).any()))
+            *static_hazards(labels))
 
 
 def describe_detections(detections: np.ndarray, labels: np.ndarray, flow: np.ndarray, threshold: float,
@@ -245,7 +258,7 @@ def describe_detections(detections: np.ndarray, labels: np.ndarray, flow: np.nda
     found.sort(key=lambda item: item[0])
     ordered = {name: counts[name] for name in MOVABLE_CLASSES if name in counts}
     return (tuple(item for _, item in found[:max_objects]), ordered,
-            bool((labels == CLASSES.index("traffic_cone")).any()), bool((labels == CLASSES.index("barrier")).any()))
+            *static_hazards(labels))
 
 
 # Reading a layout off a grid: a cross road shows as road reaching at least ARM_LENGTH beyond the main road's

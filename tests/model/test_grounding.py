@@ -195,6 +195,7 @@ def test_the_writer_states_the_ego_speed_and_the_heads_surroundings(model):
     assert text.text.endswith("It should go straight. Nearby: a pedestrian 3.5 m ahead, walking at 1.2 m/s. "
                               "In the grid: 1 pedestrian.")
     assert parsed.ego_speed == 7.0 and parsed.objects[0].name == "pedestrian" and parsed.counts == {"pedestrian": 1}
+    assert text.finish_reason == "eos_token"  # the surroundings close the caption: the LM adds nothing after them
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

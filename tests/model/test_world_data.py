@@ -241,3 +241,16 @@ def test_a_caption_from_agent_centres_counts_neighbours_apart_and_reads_their_fl
     assert [o.name for o in objects] == ["car", "pedestrian", "car"]  # nearest first
     assert objects[0].speed == 0.0 and objects[1].speed == 1.2 and objects[1].direction == "left"
     assert describe_occupancy(labels, flow)[1] == {"car": 1, "pedestrian": 1}  # the groups merge them
+
+
+def test_a_few_stray_barrier_voxels_do_not_put_barriers_on_the_road():
+    from drivepi.model.world.dataengine import BARRIER_MIN_VOXELS, static_hazards
+
+    labels = np.full(wire.GRID_SHAPE, FREE_LABEL, dtype=np.uint8)
+    labels[120, 80:83, 2] = wire.CLASSES.index("barrier")  # three voxels a predicted grid drew
+    labels[100, 130, 1] = wire.CLASSES.index("traffic_cone")  # a cone is one or two voxels: one is enough
+    assert static_hazards(labels) == (True, False)
+    labels[120:125, 80:84, 2] = wire.CLASSES.index("barrier")  # a 2 m × 1.6 m run of barrier
+    assert (labels == wire.CLASSES.index("barrier")).sum() >= BARRIER_MIN_VOXELS
+    assert static_hazards(labels) == (True, True)
+    assert describe_occupancy(labels, np.zeros((*wire.GRID_SHAPE, 2), np.float32))[2:] == (True, True)
