@@ -517,7 +517,7 @@ class ObjectHead(DenseHead):
             truth.append(box_code)
         focal = losses.centre_focal_loss(heat, torch.stack(wanted))
         picked_code = torch.cat(picked)
-        l1 = (picked_code - torch.cat(truth)).abs().mean() if len(picked_code) else losses._zero(code)
+        l1 = (picked_code - torch.cat(truth)).abs().mean() if len(picked_code) else code.sum() * 0.0  # no agent: graph-connected 0
         return {"objects": focal + l1, "objects/heatmap": focal, "objects/box": l1}
 
     def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:

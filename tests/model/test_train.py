@@ -397,5 +397,9 @@ def test_the_heads_stage_trains_an_object_head_on_the_stored_boxes_alone(prefix_
         history.append(terms["objects"].item())
     assert history[-1] < history[0]
     assert has_grad(model.heads["objects"]) and not has_grad(model.heads["occupancy"]) and not has_grad(model.dense_neck)
+    empty = DenseTargets(labels[None], flow[None], None, boxes=[boxes[:0]], box_labels=[classes[:0]])
+    terms = model(state, targets=empty, loss_heads=["objects"]).losses  # a scene without agents: empty cells only
+    assert torch.isfinite(terms["objects"]) and terms["objects/box"] == 0
+    terms["objects"].backward()
     after = model.run_heads(state, seed=0)
     assert torch.equal(before.occupancy, after.occupancy) and torch.equal(before.flow, after.flow)
