@@ -224,7 +224,8 @@ def run_frame_check(model, frame: str) -> None:
         raise SystemExit(f"--frame: {error}") from None
     if scene.lidar_points is None or not len(scene.lidar_points):
         raise SystemExit("--frame: the frame has no LiDAR points to check the occupancy against")
-    labels = model.predict([scene])[0].occupancy
+    prefix = model.encode(preprocess([scene], model.config))  # once: the occupancy and the object head read it
+    labels = model.dense_heads(prefix)[0][0].cpu().numpy()
     figures = lidar_consistency(labels, scene.lidar_points)
     print(f"{frame}: LiDAR recall {figures['recall']:.1f} % of {int(figures['returns'])} returns above 0.3 m; "
           f"violation {figures['violation']:.1f} % of {int(figures['occupied_voxels'])} predicted occupied voxels")
@@ -233,7 +234,7 @@ def run_frame_check(model, frame: str) -> None:
         print(f"annotated agents (≥ 5 returns, in the grid): {agents['found']:.1f} % of {int(agents['boxes'])} found, "
               f"{agents['named']:.1f} % of those named right; {agents['phantoms']:.1f} % of the "
               f"{int(agents['agents_drawn'])} agents the occupancy draws stand where no agent is annotated")
-        objects = model.objects(model.encode(preprocess([scene], model.config)))
+        objects = model.objects(prefix)
         if objects is not None:
             agent = [i for i, name in enumerate(names) if name in MOVABLE_CLASSES]
             found = object_percentages(object_matches(

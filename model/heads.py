@@ -495,10 +495,7 @@ class ObjectHead(DenseHead):
         return torch.cat([inputs.voxel_features, *pooled], dim=1)
 
     def forward(self, inputs: HeadInputs) -> torch.Tensor:
-        return self.from_maps(self.maps(inputs))
-
-    def from_maps(self, maps: torch.Tensor) -> torch.Tensor:
-        x = F.silu(self.stem_norm(self.stem(self.input_norm(maps))))
+        x = F.silu(self.stem_norm(self.stem(self.input_norm(self.maps(inputs)))))
         for block, norm in zip(self.blocks, self.norms):
             x = x + F.silu(norm(block(x)))
         return torch.cat([self.heatmap(x), self.box(x)], dim=1)
@@ -567,10 +564,11 @@ def complete_agents(labels: torch.Tensor, agents: torch.Tensor, threshold: float
         boxes = agents[scene, agents[scene, :, 3] >= threshold]
         if not len(boxes):
             continue
-        reach = torch.stack([boxes[:, 5:7].norm(dim=1) / 2, boxes[:, 5:7].norm(dim=1) / 2, boxes[:, 7] / 2], dim=1)
-        centre = boxes[:, [0, 1, 4]]
-        low = ((centre - reach - torch.tensor(RANGE_MIN, device=labels.device)) / VOXEL_SIZE).floor().long()
-        high = ((centre + reach - torch.tensor(RANGE_MIN, device=labels.device)) / VOXEL_SIZE).floor().long()
+        half_diagonal = boxes[:, 5:7].norm(dim=1) / 2  # how far a box of any yaw reaches in x and y
+        reach = torch.stack([half_diagonal, half_diagonal, boxes[:, 7] / 2], dim=1)
+        centre = boxes[:, [0, 1, 4]] - torch.tensor(RANGE_MIN, device=labels.device)
+        low = ((centre - reach) / VOXEL_SIZE).floor().long()
+        high = ((centre + reach) / VOXEL_SIZE).floor().long()
         low, high = low.clamp(min=0), torch.minimum(high, grid - 1)
         candidates = [torch.cartesian_prod(*(torch.arange(int(a), int(b) + 1, device=labels.device) for a, b in zip(lo, hi)))
                       for lo, hi in zip(low, high) if (hi >= lo).all()]

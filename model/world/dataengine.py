@@ -228,10 +228,16 @@ def describe_occupancy(labels: np.ndarray, flow: np.ndarray, radius: float = 30.
             # 48 → 51 % of named objects right).
             speed = float(np.median(np.linalg.norm(flow[voxels].astype(np.float64), axis=1)))
             found.append((distance, CaptionObject(name, round(distance, 1), _direction(x, y), _speed(speed))))
-    found.sort(key=lambda item: item[0])
+    return surroundings(found, counts, labels, max_objects)
+
+
+def surroundings(found: list[tuple[float, CaptionObject]], counts: dict[str, int], labels: np.ndarray,
+                 max_objects: int) -> tuple[tuple[CaptionObject, ...], dict[str, int], bool, bool]:
+    """The nearest ``max_objects`` of the (distance, agent) pairs ``found``, the counts in the box captions' class
+    order, and the grid's static hazards: what :func:`describe_occupancy` and :func:`describe_detections` return."""
+    found = sorted(found, key=lambda item: item[0])
     ordered = {name: counts[name] for name in MOVABLE_CLASSES if name in counts}  # as the box captions list them
-    return (tuple(item for _, item in found[:max_objects]), ordered,
-            *static_hazards(labels))
+    return (tuple(item for _, item in found[:max_objects]), ordered, *static_hazards(labels))
 
 
 def describe_detections(detections: np.ndarray, labels: np.ndarray, flow: np.ndarray, threshold: float,
@@ -255,10 +261,7 @@ def describe_detections(detections: np.ndarray, labels: np.ndarray, flow: np.nda
             near = speeds[window][movable[window]]
             speed = float(np.median(near)) if len(near) else 0.0
             found.append((distance, CaptionObject(name, round(distance, 1), _direction(x, y), _speed(speed))))
-    found.sort(key=lambda item: item[0])
-    ordered = {name: counts[name] for name in MOVABLE_CLASSES if name in counts}
-    return (tuple(item for _, item in found[:max_objects]), ordered,
-            *static_hazards(labels))
+    return surroundings(found, counts, labels, max_objects)
 
 
 # Reading a layout off a grid: a cross road shows as road reaching at least ARM_LENGTH beyond the main road's
