@@ -1,10 +1,11 @@
 """Benchmark: does decode keep its cadence while scenes are prefilled and planned beside it?
 
-    .venv/bin/python bench/cadence.py --streams 8 --tokens 64 --uploads 4 --rounds 3
+    .venv/bin/python bench/cadence.py --streams 8 --tokens 64 --uploads 4 --rounds 3 [--ask question]
 
 In process, tiny preset. Each round streams ``--streams`` answers on cached scenes (fixed length,
 ``ignore_eos``) and records every inter-token gap, once on an otherwise idle engine and once while
-``--uploads`` new scenes are uploaded and their trajectories asked, for an engine with the background
+``--uploads`` new scenes are uploaded and their trajectories asked (``--ask question``: a status question
+about each, which joins the running streams on the decode lane), for an engine with the background
 lane (prefill and heads on their own thread) and one without; rounds interleave the engines so load
 from elsewhere hits both alike. Prints median and p99 ITL per engine and condition, and the ratios.
 """
@@ -20,13 +21,16 @@ import torch
 
 from drivepi.model import load_default
 from drivepi.model.generation import SamplingParams
+from drivepi.model.prompts import STATUS_QUESTION, format_position
 from drivepi.model.world import generate_scene
 from drivepi.service.engine import Engine, EngineConfig
 
 QUESTION = "Predict the future 6-frame trajectory of the ego car in the last."
+FRESH_QUESTION = STATUS_QUESTION.format(pos=format_position(100, 100, 8))
 
 
-async def gaps(engine: Engine, scene_ids: list[str], tokens: int, uploads: list[tuple[str, object]]) -> list[float]:
+async def gaps(engine: Engine, scene_ids: list[str], tokens: int, uploads: list[tuple[str, object]],
+               ask: str = "trajectory") -> list[float]:
     """Inter-token gaps (s) of the streams, with the uploads (if any) started as the streams run."""
     params = SamplingParams(max_new_tokens=tokens, ignore_eos=True)
     seen: list[float] = []
@@ -42,7 +46,10 @@ async def gaps(engine: Engine, scene_ids: list[str], tokens: int, uploads: list[
     async def upload(scene_id: str, scene) -> None:
         await asyncio.sleep(0.05)
         await asyncio.to_thread(engine.add_scene, scene_id, scene)
-        await engine.trajectory(scene_id)
+        if ask == "question":
+            await engine.answer(scene_id, FRESH_QUESTION, SamplingParams(max_new_tokens=2))
+        else:
+            await engine.trajectory(scene_id)
 
     await asyncio.gather(*(stream(s) for s in scene_ids), *(upload(s, scene) for s, scene in uploads))
     return seen
@@ -68,10 +75,10 @@ async def main(args: argparse.Namespace) -> None:
             samples.setdefault((name, "idle"), []).extend(await gaps(engine, list(cached), args.tokens, []))
             batch = [(f"fresh-{round_index}-{i}", fresh[uploaded + i]) for i in range(args.uploads)]
             uploaded += args.uploads
-            samples.setdefault((name, "uploads"), []).extend(await gaps(engine, list(cached), args.tokens, batch))
+            samples.setdefault((name, "uploads"), []).extend(await gaps(engine, list(cached), args.tokens, batch, args.ask))
     for engine in engines.values():
         await engine.drain()
-    print(f"tiny preset, {args.streams} streams × {args.tokens} tokens, {args.uploads} uploads + plans per "
+    print(f"tiny preset, {args.streams} streams × {args.tokens} tokens, {args.uploads} uploads + {args.ask}s per "
           f"round, {args.rounds} rounds, {args.threads} torch thread(s)\n")
     print("| engine | ITL median, idle | p99, idle | median, uploads | p99, uploads | p99 uploads / idle |")
     print("|---|---:|---:|---:|---:|---:|")
@@ -88,4 +95,6 @@ if __name__ == "__main__":
     parser.add_argument("--uploads", type=int, default=4)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--ask", choices=("trajectory", "question"), default="trajectory",
+                        help="what each upload asks: its plan (background lane) or a status question (decode lane)")
     asyncio.run(main(parser.parse_args()))

@@ -132,13 +132,16 @@ class PrefixState:
 
     @staticmethod
     def concat(states: Sequence[PrefixState]) -> PrefixState:
-        """Stack single-scene states into one batch (for batched heads or decode)."""
+        """Stack single-scene states into one batch (for batched heads or decode), with their kept head maps
+        when every state has them (read once each: the scene cache may shed them from another thread)."""
         layers = range(len(states[0].keys))
+        kept = [s.heads for s in states]
         return PrefixState(
             [torch.cat([s.keys[i] for s in states]) for i in layers],
             [torch.cat([s.values[i] for s in states]) for i in layers],
             *(None if getattr(states[0], name) is None else torch.cat([getattr(s, name) for s in states])
               for name in _SCENE_TENSORS),
+            heads=HeadInputs.concat(kept) if all(h is not None for h in kept) else None,
         )
 
     @property
@@ -429,6 +432,15 @@ class DrivePI(PreTrainedModel):
         labels, flow = self.dense_heads(prefix)
         return HeadOutputs(occupancy=labels, flow=flow, trajectory=self.plan(prefix, num_samples, seed))
 
+    def answer_inputs(self, prefix: PrefixState) -> HeadInputs:
+        """What every answer about a single-scene ``prefix`` reads, computed once and kept on it: its head maps
+        (:meth:`head_inputs`) and, when answers complete the occupancy with the object head, its agents. The
+        engine's background lane calls it after a prefill, so a question's join on the decode lane finds them."""
+        inputs = self.head_inputs(prefix)
+        if self.config.agent_fill_threshold is not None:
+            self.agents(inputs)
+        return inputs
+
     def agents(self, inputs: HeadInputs) -> torch.Tensor | None:
         """The object head's strongest agents [B, K, 9] (``heads.AGENT_FIELDS``), kept on ``inputs`` once decoded
         (a scene's kept inputs then answer every question with them); None without an object head."""
@@ -650,11 +662,7 @@ class DrivePI(PreTrainedModel):
         known = all(key in scene_of[scene].plans for scene, key in zip(row_scenes, row_keys))
         row_plans = torch.stack([scene_of[scene].plans[key] for scene, key in zip(row_scenes, row_keys)]) \
             if known else None
-        kept = [self.head_inputs(prefix) for prefix in scene_of]
-        if self.config.agent_fill_threshold is not None:
-            for inputs in kept:
-                self.agents(inputs)  # decoded once per scene and kept with its maps, not once per join
-        batch_inputs = HeadInputs.concat(kept)
+        batch_inputs = HeadInputs.concat([self.answer_inputs(prefix) for prefix in scene_of])
         hidden, facts = self.text_forward(ids, cache, batch_inputs, lengths - 1, noise, attention_mask=mask,
                                           position_ids=positions, row_scene=row_scene,
                                           shared_prefix=share_prefixes(prefixes),

@@ -30,10 +30,15 @@ class ModelRunner:
 
     @torch.inference_mode()
     def prefill(self, items: list[PrefillItem]) -> list[PrefixState]:
-        """One batched prefix forward for distinct scenes; one single-scene state each."""
+        """One batched prefix forward for distinct scenes; one single-scene state each, with what answers read
+        (its head maps and agents) kept on it: computed here, on the background lane, or the first question's
+        join computes them on the decode lane (~0.3 s on the tiny preset's CPU) while every stream waits."""
         batch = SceneBatch.collate([item.batch for item in items])
         state = self.model.encode(batch)
-        return [state.select(i) for i in range(len(items))]
+        states = [state.select(i) for i in range(len(items))]
+        for single in states:
+            self.model.answer_inputs(single)
+        return states
 
     @torch.inference_mode()
     def occupancy(self, items: list[OccupancyItem]) -> list[tuple[np.ndarray, np.ndarray, SceneAccount]]:

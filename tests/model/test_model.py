@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -357,7 +359,7 @@ def test_two_lanes_asking_for_a_new_scenes_maps_at_once_compute_them_once(model,
     import threading
     import time
 
-    fresh = PrefixState.concat([prefix])  # no maps kept yet
+    fresh = dataclasses.replace(prefix, heads=None)  # no maps kept yet
     computed, entered = [], threading.Event()
     decode = model.bev_decoder.forward
 

@@ -99,3 +99,27 @@ def test_a_caption_reads_its_surroundings_from_the_background_lane(make_engine, 
     assert threads == []  # neither lane called the single-scene path: the occupancy batch wrote it
     assert answer.token_ids == reference_answer("scene-1", "Describe the driving scene.", params).token_ids
     assert engine.entry("scene-1").account is not None
+
+
+def test_a_question_on_a_new_scene_finds_its_head_maps_computed_by_the_prefill(make_engine, engine_scenes, monkeypatch):
+    """The maps and agents every answer reads are computed with the prefill, on the background lane: the first
+    question's join (on the decode lane, beside every running stream) computes none of them."""
+    engine = make_engine()
+    engine.add_scene("fresh", engine_scenes["scene-2"])
+    computed: list[str] = []
+    compute, decode_agents = engine.model._compute_head_inputs, engine.model.heads["objects"].decode
+
+    def recorded_maps(prefix):
+        computed.append(f"maps on {threading.current_thread().name}")
+        return compute(prefix)
+
+    def recorded_agents(*args):
+        computed.append(f"agents on {threading.current_thread().name}")
+        return decode_agents(*args)
+
+    monkeypatch.setattr(engine.model, "_compute_head_inputs", recorded_maps)
+    monkeypatch.setattr(engine.model.heads["objects"], "decode", recorded_agents)
+    answer = run(engine.answer("fresh", QUESTIONS[0], SamplingParams(max_new_tokens=2)))
+    assert answer.token_ids
+    assert computed == ["maps on drivepi-engine-background", "agents on drivepi-engine-background"]
+    assert engine.entry("fresh").prefix.heads.agents is not None
