@@ -4,10 +4,11 @@
 
 For each agent fill threshold (``config.agent_fill_threshold``; "none" leaves the occupancy as the occupancy
 head draws it) it prints status and class accuracy at the data engine's asked voxels, as the answers read
-them, with RayIoU and mIoU of the completed map. For each caption threshold (``config.object_threshold``) it
-prints the caption facts about agents (the objects named and the per-class counts, ``metrics.qa.caption_facts``)
-against the occupancy's connected groups, and the object head's recall and precision
-(``metrics.objects.object_matches``). The heads run once per scene; only the thresholds vary.
+them, with RayIoU and mIoU of the completed map. For each caption threshold (``config.object_threshold``: the
+score an agent needs to be named) it prints the caption facts about agents (the objects named and the per-class
+counts, ``metrics.qa.caption_facts``) against the occupancy's connected groups, and the object head's recall
+and precision at it (``metrics.objects.object_matches``); the counts, from every centre's score
+(``dataengine.expected_counts``), do not depend on it. The heads run once per scene; only the thresholds vary.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from drivepi.model.world.dataengine import (
 )
 
 FILL_THRESHOLDS = (None, 0.3, 0.4, 0.5, 0.6, 0.7)
-CAPTION_THRESHOLDS = (0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
+CAPTION_THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7)
 
 
 def agent_facts(objects: tuple, counts: dict, truth: Caption) -> list[bool]:

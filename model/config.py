@@ -133,6 +133,9 @@ class DrivePIConfig(PreTrainedConfig):
     # occupancy's connected groups (None: the groups) and to `drivepi eval`'s object figures (None: 0.3).
     use_object_head: bool = False
     object_threshold: float | None = None
+    # The object head also gives each agent's velocity (vx, vy; CenterPoint's), which a caption then states it
+    # moving at (else the flow head's median speed around its centre).
+    object_velocity: bool = False
     # With an object head: the free voxels inside an agent box scoring this or more take its class (an agent's
     # far side, which no ray reaches; heads.complete_agents). None: the occupancy head's voxels as they are.
     agent_fill_threshold: float | None = None

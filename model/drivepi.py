@@ -442,7 +442,7 @@ class DrivePI(PreTrainedModel):
         return inputs
 
     def agents(self, inputs: HeadInputs) -> torch.Tensor | None:
-        """The object head's strongest agents [B, K, 9] (``heads.AGENT_FIELDS``), kept on ``inputs`` once decoded
+        """The object head's strongest agents [B, K, 9 or 11] (``heads.AGENT_FIELDS``), kept on ``inputs`` once decoded
         (a scene's kept inputs then answer every question with them); None without an object head."""
         if "objects" not in self.heads:
             return None

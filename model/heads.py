@@ -465,13 +465,14 @@ class ObjectHead(DenseHead):
     counting and naming agents needs (a caption's "Nearby" and "In the grid"), and what completes them
     (:func:`complete_agents`).
 
-    ``forward`` gives [B, classes + BOX_CODE, X, Y] (heatmap logits, then the box code); ``decode`` the
-    ``max_objects`` strongest centres [B, K, 9] (``AGENT_FIELDS``), a peak being a cell that is its class's
-    maximum over its 3×3 neighbourhood.
+    ``forward`` gives [B, classes + BOX_CODE (+ 2), X, Y] (heatmap logits, the box code, and with
+    ``config.object_velocity`` the velocity); ``decode`` the ``max_objects`` strongest centres [B, K, 9 or 11]
+    (``AGENT_FIELDS``), a peak being a cell that is its class's maximum over its 3×3 neighbourhood.
     """
 
     dilations = (1, 2, 4)
     max_objects = 64
+    velocity_weight = 0.2  # of the velocity's L1 (m/s) beside the box code's: CenterPoint's code weight for it
 
     def __init__(self, config: DrivePIConfig) -> None:
         super().__init__()
@@ -488,6 +489,12 @@ class ObjectHead(DenseHead):
         self.norms = nn.ModuleList(nn.GroupNorm(8, c) for _ in self.dilations)
         self.heatmap = CentreHeatmap(c, self.classes, 1)
         self.box = nn.Conv2d(c, losses.BOX_CODE, 1)
+        # A conv of its own, not two more box-code channels, so a trained head without it loads unchanged; it
+        # starts at zero (standing still) rather than at random speeds.
+        self.velocity = nn.Conv2d(c, 2, 1) if config.object_velocity else None
+        if self.velocity is not None:
+            nn.init.zeros_(self.velocity.weight)
+            nn.init.zeros_(self.velocity.bias)
 
     def maps(self, inputs: HeadInputs) -> torch.Tensor:
         """What it reads, [B, C + C_b…, X, Y]: the neck's map and the LiDAR branch maps pooled to its cells."""
@@ -498,24 +505,34 @@ class ObjectHead(DenseHead):
         x = F.silu(self.stem_norm(self.stem(self.input_norm(self.maps(inputs)))))
         for block, norm in zip(self.blocks, self.norms):
             x = x + F.silu(norm(block(x)))
-        return torch.cat([self.heatmap(x), self.box(x)], dim=1)
+        return torch.cat([self.heatmap(x), self.box(x), *([] if self.velocity is None else [self.velocity(x)])], dim=1)
 
     def loss(self, inputs: HeadInputs, targets: DenseTargets) -> dict[str, torch.Tensor]:
-        """The centre heatmap's focal loss and the box code's L1 at the true centres ("objects/…"), summed as "objects"."""
+        """The centre heatmap's focal loss and the L1 of the box code (and velocity) at the true centres
+        ("objects/…"), summed as "objects"."""
         if targets.boxes is None:
             return {}
         raw = self(inputs)
         heat, code = raw[:, : self.classes], raw[:, self.classes :]
         wanted, picked, truth = [], [], []
         for scene, (boxes, labels) in enumerate(zip(targets.boxes, targets.box_labels)):
-            heatmap, centres, box_code = losses.centre_targets(boxes, labels, tuple(heat.shape[1:]), RANGE_MIN[:2], self.cell)
+            heatmap, centres, box_code, velocity = losses.centre_targets(boxes, labels, tuple(heat.shape[1:]),
+                                                                         RANGE_MIN[:2], self.cell)
             wanted.append(heatmap)
             picked.append(code[scene, :, centres[:, 1], centres[:, 2]].T)
-            truth.append(box_code)
+            truth.append(box_code if self.velocity is None else torch.cat([box_code, velocity], dim=1))
         focal = losses.centre_focal_loss(heat, torch.stack(wanted))
         picked_code = torch.cat(picked)
-        l1 = (picked_code - torch.cat(truth)).abs().mean() if len(picked_code) else code.sum() * 0.0  # no agent: graph-connected 0
-        return {"objects": focal + l1, "objects/heatmap": focal, "objects/box": l1}
+        if len(picked_code):
+            error = (picked_code - torch.cat(truth)).abs()
+            box_l1, velocity_l1 = error[:, : losses.BOX_CODE].mean(), error[:, losses.BOX_CODE :].mean()
+        else:  # no agent: graph-connected zeros
+            box_l1 = velocity_l1 = code.sum() * 0.0
+        terms = {"objects/heatmap": focal, "objects/box": box_l1}
+        if self.velocity is not None:
+            terms["objects/velocity"] = velocity_l1
+        weights = {"objects/velocity": self.velocity_weight}
+        return {"objects": sum(weights.get(name, 1.0) * term for name, term in terms.items()), **terms}
 
     def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
         scores = torch.sigmoid(raw[:, : self.classes].float())
@@ -523,15 +540,17 @@ class ObjectHead(DenseHead):
         b, c, nx, ny = peaks.shape
         score, index = peaks.flatten(1).topk(min(self.max_objects, c * nx * ny), dim=1)  # (B, K)
         label, cell = index // (nx * ny), index % (nx * ny)
-        code = raw[:, self.classes :].float().flatten(2).gather(2, cell[:, None].expand(-1, losses.BOX_CODE, -1))
+        code = raw[:, self.classes :].float().flatten(2).gather(2, cell[:, None].expand(-1, raw.shape[1] - c, -1))
         x = RANGE_MIN[0] + (cell // ny + code[:, 0]) * self.cell
         y = RANGE_MIN[1] + (cell % ny + code[:, 1]) * self.cell
         sizes = code[:, 3:6].clamp(max=4.0).exp()  # (B, 3, K): ≤ 55 m, so a wild code cannot fill the grid
         yaw = torch.atan2(code[:, 6], code[:, 7])
-        return torch.stack([x, y, label.float(), score, code[:, 2], *sizes.unbind(1), yaw], dim=-1)  # (B, K, 9)
+        velocity = code[:, losses.BOX_CODE :].unbind(1)  # (vx, vy) with a velocity conv, else nothing
+        return torch.stack([x, y, label.float(), score, code[:, 2], *sizes.unbind(1), yaw, *velocity], dim=-1)  # (B, K, 9 | 11)
 
 
-AGENT_FIELDS = ("x", "y", "class", "score", "z", "length", "width", "height", "yaw")  # ObjectHead.decode's columns
+# ObjectHead.decode's columns; the last two only with config.object_velocity.
+AGENT_FIELDS = ("x", "y", "class", "score", "z", "length", "width", "height", "yaw", "vx", "vy")
 
 
 def agents_at(points: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:

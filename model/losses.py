@@ -388,12 +388,12 @@ BOX_CODE = 8  # a centre's regression: offset in its cell (2), z, log length, lo
 
 
 def centre_targets(boxes: Tensor, labels: Tensor, shape: tuple[int, int, int], origin: tuple[float, float],
-                   cell: float, min_radius: int = 1) -> tuple[Tensor, Tensor, Tensor]:
+                   cell: float, min_radius: int = 1) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """One scene's centre-heatmap targets (CenterNet/CenterPoint): ``boxes`` [M, ≥7] (x, y, z, length, width,
     height, yaw, …: ego frame, metres) of ``labels`` [M] → (heatmap [C, X, Y] with a Gaussian of each box's size
     peaking at 1 on its centre cell, the centres' cells [N, 3] (class, i, j) of the N boxes inside the map, and
     their regression targets [N, BOX_CODE]: the offset inside the cell in [0, 1), z, the log of the three sizes,
-    sin and cos of the yaw)."""
+    sin and cos of the yaw, and their velocities [N, 2] (``boxes``' columns 7 and 8; zeros where it has none))."""
     classes, nx, ny = shape
     heatmap = torch.zeros(shape, dtype=torch.float32, device=boxes.device)
     at = (boxes[:, :2].float() - boxes.new_tensor(origin)) / cell  # (M, 2) in cells
@@ -411,7 +411,8 @@ def centre_targets(boxes: Tensor, labels: Tensor, shape: tuple[int, int, int], o
         heatmap[label, rows, cols] = torch.maximum(heatmap[label, rows, cols], piece)
     code = torch.cat([at - cells, boxes[:, 2:3], boxes[:, 3:6].clamp(min=1e-3).log(),
                       boxes[:, 6:7].sin(), boxes[:, 6:7].cos()], dim=1)
-    return heatmap, torch.cat([labels[:, None], cells], dim=1), code
+    velocity = boxes[:, 7:9] if boxes.shape[1] >= 9 else boxes.new_zeros(len(boxes), 2)
+    return heatmap, torch.cat([labels[:, None], cells], dim=1), code, velocity
 
 
 def centre_focal_loss(logits: Tensor, heatmap: Tensor, alpha: float = 2.0, beta: float = 4.0) -> Tensor:

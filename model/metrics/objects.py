@@ -24,6 +24,7 @@ from scipy import ndimage
 
 from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, MOVABLE_CLASSES, RANGE_MIN, VOXEL_SIZE
 
+from ..world.dataengine import expected_counts
 from .consistency import voxel_index
 
 PHANTOM_MARGIN = 1.0  # m around a box within which a predicted agent counts as that box's
@@ -102,8 +103,9 @@ def object_matches(objects: np.ndarray, boxes: np.ndarray, box_labels: np.ndarra
     stand against the agent boxes [M, ≥2] of classes ``box_labels`` [M]: each, strongest first, takes the nearest
     free box of its class within ``max_distance`` (CenterPoint-style matching by centre distance).
 
-    Returns the counts (boxes, centres found, matched, classes present in either, classes counted right), which
-    add up over scenes; :func:`object_percentages` gives recall, precision and counts right (%).
+    Returns the counts (boxes, centres found, matched, classes present in either, classes counted right by the
+    captions' estimate from every centre, ``dataengine.expected_counts``), which add up over scenes;
+    :func:`object_percentages` gives recall, precision and counts right (%).
     """
     found = objects[objects[:, 3] >= threshold, :4]
     found = found[np.argsort(-found[:, 3], kind="stable")]
@@ -115,7 +117,7 @@ def object_matches(objects: np.ndarray, boxes: np.ndarray, box_labels: np.ndarra
         if len(candidates):
             free[candidates[np.argmin(distance[candidates])]] = False
             matched += 1
-    stated = np.bincount(found[:, 2].astype(int), minlength=len(MOVABLE_CLASSES))
+    stated = expected_counts(objects)
     true = np.bincount(np.asarray(box_labels, dtype=int), minlength=len(MOVABLE_CLASSES))
     present = (stated > 0) | (true > 0)
     return {"object_boxes": float(len(boxes)), "objects_found": float(len(found)), "objects_matched": float(matched),

@@ -240,27 +240,43 @@ def surroundings(found: list[tuple[float, CaptionObject]], counts: dict[str, int
     return (tuple(item for _, item in found[:max_objects]), ordered, *static_hazards(labels))
 
 
+def expected_counts(detections: np.ndarray) -> np.ndarray:
+    """Agents per movable class [8] that an object head's centres ``detections`` [K, ≥4] (x, y, class, score, …)
+    add up to: each class's scores summed and rounded, the expected count when a score is the chance that its
+    centre is an agent. Exact more often than counting the centres above one threshold, which must trade a
+    missed agent against a false one for every class at once (tuning scenes, seed 2000, run 34 continued:
+    33.3 % of the class counts exact against 23.9 % at 0.3)."""
+    sums = np.bincount(detections[:, 2].astype(int), weights=detections[:, 3].astype(np.float64),
+                       minlength=len(MOVABLE_CLASSES))
+    return np.rint(sums).astype(int)
+
+
 def describe_detections(detections: np.ndarray, labels: np.ndarray, flow: np.ndarray, threshold: float,
                         radius: float = 30.0, max_objects: int = 8) -> tuple[tuple[CaptionObject, ...], dict[str, int], bool, bool]:
     """What a caption says about the surroundings from an object head's agent centres, with the occupancy grid
-    and its flow: as :func:`describe_occupancy`, but each agent is a detected centre (``detections`` [K, ≥4]:
-    x, y in metres, class, score, …; those scoring ``threshold`` or more), moving at the median flow speed of the
-    movable voxels in the 1.2 m column around it (standing still where the grid holds none)."""
-    kept = detections[detections[:, 3] >= threshold, :4]
+    and its flow: as :func:`describe_occupancy`, but the agents it names are the detected centres
+    (``detections`` [K, ≥4]: x, y in metres, class, score, …) scoring ``threshold`` or more, each moving at its
+    own velocity when the detections carry one (``heads.AGENT_FIELDS`` vx, vy: 11 columns), else at the median
+    flow speed of the movable voxels in the 1.2 m column around it (standing still where the grid holds none);
+    its counts are every centre's :func:`expected_counts`."""
+    kept = detections[detections[:, 3] >= threshold]
     movable = labels < len(MOVABLE_CLASSES)
     speeds = np.linalg.norm(flow.astype(np.float64), axis=-1)
     found: list[tuple[float, CaptionObject]] = []
-    counts: dict[str, int] = {}
-    for x, y, label, _ in kept:
-        name = MOVABLE_CLASSES[int(label)]
-        counts[name] = counts.get(name, 0) + 1
+    counts = {name: int(count) for name, count in zip(MOVABLE_CLASSES, expected_counts(detections)) if count}
+    for row in kept:
+        x, y, name = row[0], row[1], MOVABLE_CLASSES[int(row[2])]
         distance = float(np.hypot(x, y))
-        if distance <= radius:
+        if distance > radius:
+            continue
+        if len(row) >= 11:
+            speed = float(np.hypot(row[9], row[10]))
+        else:
             i, j = (int((value - low) / VOXEL_SIZE) for value, low in ((x, RANGE_MIN[0]), (y, RANGE_MIN[1])))
             window = (slice(max(i - 1, 0), i + 2), slice(max(j - 1, 0), j + 2))
             near = speeds[window][movable[window]]
             speed = float(np.median(near)) if len(near) else 0.0
-            found.append((distance, CaptionObject(name, round(distance, 1), _direction(x, y), _speed(speed))))
+        found.append((distance, CaptionObject(name, round(distance, 1), _direction(x, y), _speed(speed))))
     return surroundings(found, counts, labels, max_objects)
 
 

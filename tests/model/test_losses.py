@@ -303,14 +303,15 @@ def test_total_loss_weights_skips_and_rejects_unknown() -> None:
 def test_centre_targets_peak_at_each_agent_and_its_offset_inside_the_cell() -> None:
     from drivepi.model.losses import centre_targets
 
-    boxes = torch.tensor([[2.0, -3.5, 0.8, 4.5, 1.9, 1.7, 0.5, 0.0, 0.0],   # a car
-                          [-10.3, 7.9, 0.9, 0.7, 0.7, 1.8, -2.0, 0.0, 0.0],  # a pedestrian
+    boxes = torch.tensor([[2.0, -3.5, 0.8, 4.5, 1.9, 1.7, 0.5, 6.0, -1.0],   # a car, driving
+                          [-10.3, 7.9, 0.9, 0.7, 0.7, 1.8, -2.0, 0.0, 0.0],  # a pedestrian, standing
                           [90.0, 0.0, 0.8, 4.5, 1.9, 1.7, 0.0, 0.0, 0.0]])  # beyond the map: left out
-    heatmap, centres, code = centre_targets(boxes, torch.tensor([0, 7, 0]), (8, 100, 100), (-40.0, -40.0), 0.8)
+    heatmap, centres, code, velocity = centre_targets(boxes, torch.tensor([0, 7, 0]), (8, 100, 100), (-40.0, -40.0), 0.8)
     assert centres.tolist() == [[0, 52, 45], [7, 37, 59]]
     assert torch.allclose(code[:, :2], torch.tensor([[0.5, 0.625], [0.125, 0.875]]), atol=1e-5)  # offset in the cell
     assert torch.allclose(code[:, 3:6].exp(), boxes[:2, 3:6]) and torch.allclose(code[:, 2], boxes[:2, 2])
     assert torch.allclose(torch.atan2(code[:, 6], code[:, 7]), boxes[:2, 6])
+    assert velocity.tolist() == [[6.0, -1.0], [0.0, 0.0]]
     assert heatmap[0, 52, 45] == 1 and heatmap[7, 37, 59] == 1 and int((heatmap == 1).sum()) == 2
     assert heatmap[0].sum() > heatmap[7].sum() > 1  # the bigger agent spreads wider; neighbours are below 1
     assert heatmap[1:7].sum() == 0

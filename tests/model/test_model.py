@@ -81,6 +81,12 @@ def test_the_object_head_decodes_its_peaks_to_agent_boxes_where_the_heatmap_puts
     assert torch.allclose(strong[:, :2], torch.tensor([[1.8, -3.8], [-10.2, 7.4]]), atol=1e-5)
     assert torch.allclose(strong[0, 4:], torch.tensor([0.8, 4.5, 1.9, 1.6, torch.pi / 2]), atol=1e-5)
     assert (found[0, 2:, 3] < 0.01).all()
+    moving = ObjectHead(DrivePIConfig.from_preset("tiny", object_velocity=True))
+    with_velocity = torch.cat([raw, torch.zeros(1, 2, 100, 100)], dim=1)
+    with_velocity[0, 16:, 52, 45] = torch.tensor([6.0, -1.5])  # the car drives; the pedestrian stands
+    found = moving.decode(with_velocity)
+    assert found.shape == (1, ObjectHead.max_objects, 11)
+    assert found[0, :2, 9:].tolist() == [[6.0, -1.5], [0.0, 0.0]]
 
 
 def test_agent_boxes_complete_the_free_voxels_they_hold_as_the_answers_about_one_voxel_read_them():

@@ -403,3 +403,26 @@ def test_the_heads_stage_trains_an_object_head_on_the_stored_boxes_alone(prefix_
     terms["objects"].backward()
     after = model.run_heads(state, seed=0)
     assert torch.equal(before.occupancy, after.occupancy) and torch.equal(before.flow, after.flow)
+
+
+def test_an_object_head_with_velocity_learns_the_boxes_velocities(prefix_cache, small_checkpoint):
+    from drivepi.model.heads import DenseTargets
+
+    prefix_cache.build_truth(seed=1, count=2, workers=0, boxes=True)
+    model = load_model(small_checkpoint, use_object_head=True, object_velocity=True).train()
+    optimizer = torch.optim.AdamW(trainable_parameters(model, "heads", ["objects"]), lr=3e-3)
+    state = prefix_cache.load(1, torch.device("cpu"))
+    labels, flow = prefix_cache.load_truth(1)
+    boxes, classes = prefix_cache.load_boxes(1)
+    assert boxes[:, 7:9].abs().sum() > 0  # some agent moves
+    targets = DenseTargets(labels[None], flow[None], None, boxes=[boxes], box_labels=[classes])
+    history = []
+    for _ in range(5):
+        terms = model(state, targets=targets, loss_heads=["objects"]).losses
+        assert set(terms) == {"objects", "objects/heatmap", "objects/box", "objects/velocity"}
+        optimizer.zero_grad()
+        terms["objects"].backward()
+        optimizer.step()
+        history.append(terms["objects/velocity"].item())
+    assert history[-1] < history[0]
+    assert model.objects(state).shape[-1] == 11

@@ -254,3 +254,34 @@ def test_a_few_stray_barrier_voxels_do_not_put_barriers_on_the_road():
     assert (labels == wire.CLASSES.index("barrier")).sum() >= BARRIER_MIN_VOXELS
     assert static_hazards(labels) == (True, True)
     assert describe_occupancy(labels, np.zeros((*wire.GRID_SHAPE, 2), np.float32))[2:] == (True, True)
+
+
+def test_a_caption_counts_the_agents_its_centres_scores_add_up_to():
+    """Counts are each class's scores summed and rounded: two half-sure cars are one car, a sure one is one, and
+    centres below the naming threshold still count (a caption names only the agents it is sure of)."""
+    from drivepi.model.world.dataengine import describe_detections, expected_counts
+
+    car, truck = wire.CLASSES.index("car"), wire.CLASSES.index("truck")
+    detections = np.array([[5.0, 0.0, car, 0.95], [9.0, 3.0, car, 0.45], [15.0, -3.0, car, 0.5],
+                           [-8.0, 0.0, truck, 0.3], [20.0, 9.0, truck, 0.1]], dtype=np.float32)
+    assert expected_counts(detections).tolist() == [2, 0, 0, 0, 0, 0, 0, 0]  # cars 1.9; trucks 0.4
+    labels = np.full(wire.GRID_SHAPE, FREE_LABEL, dtype=np.uint8)
+    objects, counts, _, _ = describe_detections(detections, labels, np.zeros((*wire.GRID_SHAPE, 2), np.float32), 0.5)
+    assert counts == {"car": 2} and [(o.name, o.distance) for o in objects] == [("car", 5.0), ("car", 15.3)]
+
+
+def test_a_caption_states_an_agents_own_velocity_when_the_object_head_gives_one():
+    """With velocities (11 columns) a named agent moves at its own speed, whatever the flow grid around it says."""
+    from drivepi.model.world.dataengine import describe_detections
+
+    car, walker = wire.CLASSES.index("car"), wire.CLASSES.index("pedestrian")
+    labels = np.full(wire.GRID_SHAPE, FREE_LABEL, dtype=np.uint8)
+    flow = np.zeros((*wire.GRID_SHAPE, 2), dtype=np.float32)
+    labels[110:116, 95:100, 2:5] = car
+    flow[110:116, 95:100, 2:5] = (9.0, 0.0)  # the flow head says the car drives
+    detections = np.zeros((2, 11), dtype=np.float32)
+    detections[0, :4], detections[1, :4] = (6.4, -0.9, car, 0.9), (0.4, 8.4, walker, 0.8)
+    detections[1, 9:] = (1.1, 0.6)  # the walker walks; the car's own velocity is zero
+    objects = describe_detections(detections, labels, flow, threshold=0.5)[0]
+    assert [(o.name, o.speed) for o in objects] == [("car", 0.0), ("pedestrian", 1.3)]
+    assert describe_detections(detections[:, :9], labels, flow, threshold=0.5)[0][0].speed == 9.0  # the flow's
