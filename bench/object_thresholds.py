@@ -4,7 +4,7 @@
 
 For each agent fill threshold (``config.agent_fill_threshold``; "none" leaves the occupancy as the occupancy
 head draws it) it prints status and class accuracy at the data engine's asked voxels, as the answers read
-them, with RayIoU and mIoU of the completed map. For each caption threshold (``config.object_threshold``: the
+them, with RayIoU, mAVE and mIoU of the completed map (its filled voxels moving with their boxes). For each caption threshold (``config.object_threshold``: the
 score an agent needs to be named) it prints the caption facts about agents (the objects named and the per-class
 counts, ``metrics.qa.caption_facts``) against the occupancy's connected groups, and the object head's recall
 and precision at it (``metrics.objects.object_matches``); the counts, from every centre's score
@@ -24,7 +24,7 @@ from drivepi.model import prompts
 from drivepi.model.checkpoint import load_model
 from drivepi.model.drivepi import agents_only
 from drivepi.model.evaluate import CAPTION_TRUTH_RADIUS, EvalConfig, held_out_scenes
-from drivepi.model.heads import complete_agents
+from drivepi.model.heads import complete_agents, fill_agent_flow
 from drivepi.model.metrics.objects import OBJECT_COUNTS, object_matches, object_percentages
 from drivepi.model.metrics.qa import caption_facts
 from drivepi.model.metrics.ray import RayIoUAccumulator
@@ -70,13 +70,14 @@ def main() -> None:
             occupancy, flow_head = model.heads["occupancy"], model.heads["flow"]
             drawn = occupancy.decode(occupancy(inputs), inputs)
             flow_all = flow_head.decode(flow_head(inputs), inputs)
-            agents = model.agents(inputs)
+            agents = model.agents(inputs, drawn, flow_all)
             records = [r for r in generate_qa(truth, np.random.default_rng(seed), QAConfig(num_status=8, num_class=8))
                        if r["task"] in ("status", "class")]
             everyone = describe(truth, radius=CAPTION_TRUTH_RADIUS, max_objects=len(truth.boxes))
             for fill in FILL_THRESHOLDS:
                 labels = drawn if fill is None else complete_agents(drawn, agents, fill)
-                grid, flow = labels[0].numpy(), agents_only(flow_all, labels)[0].numpy()
+                moving = flow_all if fill is None else fill_agent_flow(flow_all, drawn, labels, agents, fill)
+                grid, flow = labels[0].numpy(), agents_only(moving, labels)[0].numpy()
                 rays[fill].update(grid, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
                 voxels[fill].update(grid, truth.labels)
                 for record in records:
@@ -94,11 +95,11 @@ def main() -> None:
                         for key in OBJECT_COUNTS:
                             found[threshold][key] += matches[key]
     print(f"{args.scenes} scenes of world seed {args.seed}\n")
-    print("| agent fill threshold | status % | class % | RayIoU | mIoU |\n|---|---:|---:|---:|---:|")
+    print("| agent fill threshold | status % | class % | RayIoU | mAVE | mIoU |\n|---|---:|---:|---:|---:|---:|")
     for fill in FILL_THRESHOLDS:
         ray, voxel = rays[fill].compute(), voxels[fill].compute()
         print(f"| {fill or 'none'} | {100 * np.mean(status[fill]):.1f} | {100 * np.mean(classes[fill]):.1f} "
-              f"| {ray['RayIoU']:.1f} | {voxel['mIoU']:.1f} |")
+              f"| {ray['RayIoU']:.1f} | {ray['mAVE']:.3f} | {voxel['mIoU']:.1f} |")
     print(f"\ncaption facts about agents from the occupancy's groups: {100 * np.mean(facts['groups']):.1f} %\n")
     print("| caption threshold | facts about agents % | recall % | precision % | counts exact % |\n|---|---:|---:|---:|---:|")
     for threshold in CAPTION_THRESHOLDS:

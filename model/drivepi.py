@@ -64,8 +64,10 @@ from .heads import (
     ObjectHead,
     OccupancyHead,
     SpatialCondition,
-    agents_at,
+    agent_index_at,
+    agent_velocities,
     complete_agents,
+    fill_agent_flow,
     in_ego_clearance,
     voxel_centres,
 )
@@ -413,12 +415,19 @@ class DrivePI(PreTrainedModel):
     def dense_heads(self, prefix: PrefixState) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy labels [B, X, Y, Z] and flow [B, X, Y, Z, 2] from cached vision hidden states."""
         inputs = self.head_inputs(prefix)
-        occupancy, flow = self.heads["occupancy"], self.heads["flow"]
-        labels = occupancy.decode(occupancy(inputs), inputs)
+        labels, flow = self._drawn_maps(inputs)
         threshold = self.config.agent_fill_threshold
         if threshold is not None and "objects" in self.heads:
-            labels = complete_agents(labels, self.agents(inputs), threshold)
-        return labels, agents_only(flow.decode(flow(inputs), inputs), labels)
+            agents = self.agents(inputs, labels, flow)
+            completed = complete_agents(labels, agents, threshold)
+            flow = fill_agent_flow(flow, labels, completed, agents, threshold)
+            labels = completed
+        return labels, agents_only(flow, labels)
+
+    def _drawn_maps(self, inputs: HeadInputs) -> tuple[torch.Tensor, torch.Tensor]:
+        """The occupancy head's labels and the flow head's flow at every voxel, before any completion."""
+        occupancy, flow = self.heads["occupancy"], self.heads["flow"]
+        return occupancy.decode(occupancy(inputs), inputs), flow.decode(flow(inputs), inputs)
 
     @torch.no_grad()
     def plan(self, prefix: PrefixState, num_samples: int = 1, seed: int | None = None) -> torch.Tensor:
@@ -441,15 +450,24 @@ class DrivePI(PreTrainedModel):
             self.agents(inputs)
         return inputs
 
-    def agents(self, inputs: HeadInputs) -> torch.Tensor | None:
-        """The object head's strongest agents [B, K, 9 or 11] (``heads.AGENT_FIELDS``), kept on ``inputs`` once decoded
-        (a scene's kept inputs then answer every question with them); None without an object head."""
+    def agents(self, inputs: HeadInputs, drawn: torch.Tensor | None = None,
+               flow: torch.Tensor | None = None) -> torch.Tensor | None:
+        """The object head's strongest agents [B, K, 11] (``heads.AGENT_FIELDS``), kept on ``inputs`` once decoded
+        (a scene's kept inputs then answer every question with them); None without an object head. Their velocity
+        is the head's own with ``config.object_velocity``, else the box's as the occupancy and flow heads draw it
+        (``heads.agent_velocities``, from ``drawn`` labels and ``flow``, the dense heads' maps of ``inputs``
+        when the caller has them, else computed here)."""
         if "objects" not in self.heads:
             return None
         if inputs.agents is None:
             head = self.heads["objects"]
             with torch.no_grad():
-                inputs.agents = head.decode(head(inputs), inputs)
+                found = head.decode(head(inputs), inputs)
+                if not self.config.object_velocity:
+                    if drawn is None or flow is None:
+                        drawn, flow = self._drawn_maps(inputs)
+                    found = torch.cat([found, agent_velocities(drawn, flow, found)], dim=-1)
+            inputs.agents = found
         return inputs.agents
 
     def objects(self, prefix: PrefixState) -> torch.Tensor | None:
@@ -482,9 +500,13 @@ class DrivePI(PreTrainedModel):
         probs = logits.softmax(dim=-1)
         threshold = self.config.agent_fill_threshold
         if threshold is not None and "objects" in self.heads:  # as dense_heads completes the map (complete_agents)
-            found = agents_at(voxel_centres(voxels), self.agents(inputs)[scenes], threshold)
-            fill = (found >= 0) & (label == FREE_LABEL) & ~clear
+            agents = self.agents(inputs)[scenes]
+            index = agent_index_at(voxel_centres(voxels), agents, threshold)
+            box = agents[n, index.clamp(min=0)]  # (N, 11): each voxel's box, where it has one
+            fill = (index >= 0) & (label == FREE_LABEL) & ~clear
+            found = box[:, 2].long()
             label = torch.where(fill, found, label)
+            flow = torch.where(fill[:, None], box[:, 9:11].to(flow.dtype), flow)  # as fill_agent_flow
             probs = torch.where(fill[:, None], nn.functional.one_hot(found.clamp(min=0), probs.shape[1]).to(probs), probs)
         return VoxelReadout(probs, label, agents_only(flow, label))
 

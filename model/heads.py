@@ -553,8 +553,8 @@ class ObjectHead(DenseHead):
 AGENT_FIELDS = ("x", "y", "class", "score", "z", "length", "width", "height", "yaw", "vx", "vy")
 
 
-def agents_at(points: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:
-    """The class of the strongest agent box holding each of ``points`` [N, 3] (metres), among ``agents`` [N, K, 9]
+def agent_index_at(points: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:
+    """The index of the strongest agent box holding each of ``points`` [N, 3] (metres), among ``agents`` [N, K, ≥9]
     (each point's scene's, ``ObjectHead.decode``) scoring ``threshold`` or more; −1 where none holds it."""
     offset = points[:, None, :] - agents[..., [0, 1, 4]]  # (N, K, 3)
     cos, sin = agents[..., 8].cos(), agents[..., 8].sin()
@@ -563,8 +563,14 @@ def agents_at(points: torch.Tensor, agents: torch.Tensor, threshold: float) -> t
               & (offset[..., 2].abs() <= agents[..., 7] / 2) & (agents[..., 3] >= threshold))
     score = torch.where(inside, agents[..., 3], torch.full_like(agents[..., 3], -1.0))
     best = score.argmax(dim=1)
-    label = agents[torch.arange(len(points), device=points.device), best, 2].long()
-    return torch.where(inside.any(dim=1), label, torch.full_like(label, -1))
+    return torch.where(inside.any(dim=1), best, torch.full_like(best, -1))
+
+
+def agents_at(points: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:
+    """The class of the strongest agent box holding each of ``points`` [N, 3] (:func:`agent_index_at`); −1 where none."""
+    index = agent_index_at(points, agents, threshold)
+    label = agents[torch.arange(len(points), device=points.device), index.clamp(min=0), 2].long()
+    return torch.where(index >= 0, label, torch.full_like(label, -1))
 
 
 def voxel_centres(voxels: torch.Tensor) -> torch.Tensor:
@@ -600,3 +606,35 @@ def complete_agents(labels: torch.Tensor, agents: torch.Tensor, threshold: float
         fill = (found >= 0) & (current == FREE_LABEL)
         labels[scene][tuple(voxels[fill].T)] = found[fill].to(labels.dtype)
     return labels
+
+
+def agent_velocities(labels: torch.Tensor, flow: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
+    """[B, K, 2]: each agent box's velocity as the occupancy and flow heads draw it, the median flow (``flow``
+    [B, X, Y, Z, 2]) of the agent voxels of ``labels`` [B, X, Y, Z] inside the box (the strongest box holding a
+    voxel takes it); zero where the box holds none. A rigid agent moves as one: its unseen far side moves as
+    the voxels the LiDAR saw."""
+    velocities = torch.zeros(*agents.shape[:2], 2, device=agents.device)
+    for scene in range(len(labels)):
+        voxels = torch.nonzero(labels[scene] < len(MOVABLE_CLASSES))
+        if not len(voxels):
+            continue
+        index = agent_index_at(voxel_centres(voxels), agents[scene][None].expand(len(voxels), -1, -1), float("-inf"))
+        moving = flow[scene][tuple(voxels.T)].float()
+        for box in index[index >= 0].unique().tolist():
+            velocities[scene, box] = moving[index == box].median(dim=0).values
+    return velocities
+
+
+def fill_agent_flow(flow: torch.Tensor, drawn: torch.Tensor, completed: torch.Tensor, agents: torch.Tensor,
+                    threshold: float) -> torch.Tensor:
+    """``flow`` [B, X, Y, Z, 2] with the voxels :func:`complete_agents` filled (``drawn`` → ``completed`` labels)
+    moving at their box's velocity (``agents`` [B, K, 11], ``AGENT_FIELDS`` vx, vy): the flow head's own flow
+    there, where it never saw the agent, is the likelier wrong (tuning scenes: mAVE 1.25 with it, 1.19 so)."""
+    flow = flow.clone()
+    for scene in range(len(flow)):
+        filled = torch.nonzero(completed[scene] != drawn[scene])
+        if not len(filled):
+            continue
+        index = agent_index_at(voxel_centres(filled), agents[scene][None].expand(len(filled), -1, -1), threshold)
+        flow[scene][tuple(filled.T)] = agents[scene, index.clamp(min=0), 9:11].to(flow.dtype)
+    return flow

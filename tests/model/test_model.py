@@ -109,6 +109,28 @@ def test_agent_boxes_complete_the_free_voxels_they_hold_as_the_answers_about_one
     assert torch.equal(filled[0][tuple(voxels.T)].long(), expected)  # one voxel at a time, the same map
 
 
+def test_a_filled_agent_voxel_moves_as_the_voxels_of_its_box_the_heads_drew():
+    from drivepi.model.heads import agent_velocities, complete_agents, fill_agent_flow
+
+    labels = torch.full((1, *GRID_SHAPE), FREE_LABEL, dtype=torch.uint8)
+    labels[0, 110:112, 95:100, 2:5] = 0  # a car's near side, as the LiDAR saw it
+    flow = torch.zeros(1, *GRID_SHAPE, 2)
+    flow[0, 110:112, 95:100, 2:5] = torch.tensor([5.0, 0.5])
+    flow[0, 110, 95, 2] = torch.tensor([40.0, 40.0])  # one wild voxel: the median ignores it
+    flow[0, 113:120, 95:100] = torch.tensor([-3.0, 0.0])  # what the flow head says where it saw no car
+    agents = torch.tensor([[[6.4, -1.0, 0.0, 0.9, 0.6, 4.8, 2.0, 1.6, 0.0],
+                            [20.0, 9.0, 7.0, 0.8, 0.6, 0.6, 0.6, 1.7, 0.0]]])  # a pedestrian the heads did not draw
+    velocities = agent_velocities(labels, flow, agents)
+    assert velocities.tolist() == [[[5.0, 0.5], [0.0, 0.0]]]
+    agents = torch.cat([agents, velocities], dim=-1)
+    filled = complete_agents(labels, agents, threshold=0.5)
+    moved = fill_agent_flow(flow, labels, filled, agents, threshold=0.5)
+    assert (moved[0, 113:120, 96:99, 2:4] == torch.tensor([5.0, 0.5])).all()  # the far side moves with the car
+    drawn = labels[0] == 0
+    assert torch.equal(moved[0][drawn], flow[0][drawn])  # what the heads drew keeps its own flow
+    assert (moved[0, 113:120, 95:100, 6:] == torch.tensor([-3.0, 0.0])).all()  # above the box: not filled, untouched
+
+
 def test_forward_output_and_loss_terms(model, scenes):
     batch = preprocess(scenes[:1], model.config)
     with torch.no_grad():
