@@ -66,6 +66,8 @@ from .heads import (
     SpatialCondition,
     agent_index_at,
     agent_velocities,
+    box_columns,
+    box_medians,
     complete_agents,
     fill_agent_flow,
     in_ego_clearance,
@@ -464,11 +466,35 @@ class DrivePI(PreTrainedModel):
             with torch.no_grad():
                 found = head.decode(head(inputs), inputs)
                 if not self.config.object_velocity:
-                    if drawn is None or flow is None:
-                        drawn, flow = self._drawn_maps(inputs)
-                    found = torch.cat([found, agent_velocities(drawn, flow, found)], dim=-1)
+                    # Only the boxes that fill voxels or are named need one: the weakest threshold that uses them.
+                    used = [t for t in (self.config.agent_fill_threshold, self.config.object_threshold) if t is not None]
+                    threshold = min(used, default=math.inf)
+                    velocities = (self._box_velocities(inputs, found, threshold) if drawn is None or flow is None
+                                  else agent_velocities(drawn, flow, found, threshold))
+                    found = torch.cat([found, velocities], dim=-1)
             inputs.agents = found
         return inputs.agents
+
+    def _box_velocities(self, inputs: HeadInputs, agents: torch.Tensor, threshold: float) -> torch.Tensor:
+        """:func:`heads.agent_velocities` without the whole maps: the occupancy and flow heads run only at the
+        voxel columns the boxes scoring ``threshold`` or more may cover (a few hundred of the grid's 40 000), so a
+        new scene's prefill decodes its agents in tens of milliseconds instead of drawing both maps."""
+        occupancy, flow_head = self.heads["occupancy"], self.heads["flow"]
+        grid = tuple(self.config.occupancy_grid)
+        velocities = torch.zeros(*agents.shape[:2], 2, device=agents.device)
+        for scene in range(len(agents)):
+            columns = box_columns(agents[scene], threshold, grid[:2]).to(agents.device)
+            if not len(columns):
+                continue
+            scenes = torch.full((len(columns),), scene, device=agents.device)
+            labels = occupancy.at(inputs, scenes, columns).argmax(dim=-1)  # (N, Z), as decode
+            flow = flow_head.at(inputs, scenes, columns).float()  # (N, Z, 2)
+            heights = torch.arange(grid[2], device=agents.device)
+            voxels = torch.cat([columns[:, None].expand(-1, grid[2], -1), heights[None, :, None].expand(len(columns), -1, 1)],
+                               dim=-1).reshape(-1, 3)
+            agent = (labels.reshape(-1) < len(MOVABLE_CLASSES)) & ~in_ego_clearance(voxels, grid)
+            velocities[scene] = box_medians(voxels[agent], flow.reshape(-1, 2)[agent], agents[scene], threshold)
+        return velocities
 
     def objects(self, prefix: PrefixState) -> torch.Tensor | None:
         """:meth:`agents` of a prefix's scenes."""

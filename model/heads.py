@@ -608,21 +608,43 @@ def complete_agents(labels: torch.Tensor, agents: torch.Tensor, threshold: float
     return labels
 
 
-def agent_velocities(labels: torch.Tensor, flow: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
-    """[B, K, 2]: each agent box's velocity as the occupancy and flow heads draw it, the median flow (``flow``
-    [B, X, Y, Z, 2]) of the agent voxels of ``labels`` [B, X, Y, Z] inside the box (the strongest box holding a
-    voxel takes it); zero where the box holds none. A rigid agent moves as one: its unseen far side moves as
-    the voxels the LiDAR saw."""
+def agent_velocities(labels: torch.Tensor, flow: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:
+    """[B, K, 2]: each agent box scoring ``threshold`` or more moving as the occupancy and flow heads draw it, the
+    median flow (``flow`` [B, X, Y, Z, 2]) of the agent voxels of ``labels`` [B, X, Y, Z] inside the box (the
+    strongest box holding a voxel takes it); zero where the box holds none, and for weaker boxes. A rigid agent
+    moves as one: its unseen far side moves as the voxels the LiDAR saw."""
     velocities = torch.zeros(*agents.shape[:2], 2, device=agents.device)
     for scene in range(len(labels)):
         voxels = torch.nonzero(labels[scene] < len(MOVABLE_CLASSES))
-        if not len(voxels):
-            continue
-        index = agent_index_at(voxel_centres(voxels), agents[scene][None].expand(len(voxels), -1, -1), float("-inf"))
-        moving = flow[scene][tuple(voxels.T)].float()
-        for box in index[index >= 0].unique().tolist():
-            velocities[scene, box] = moving[index == box].median(dim=0).values
+        velocities[scene] = box_medians(voxels, flow[scene][tuple(voxels.T)], agents[scene], threshold)
     return velocities
+
+
+def box_medians(voxels: torch.Tensor, flow: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:
+    """[K, 2]: the median of ``flow`` [N, 2] at agent ``voxels`` [N, 3] inside each of one scene's boxes ``agents``
+    [K, ≥9] scoring ``threshold`` or more (zero for the others and for boxes holding none)."""
+    medians = torch.zeros(len(agents), 2, device=agents.device)
+    if not len(voxels):
+        return medians
+    index = agent_index_at(voxel_centres(voxels), agents[None].expand(len(voxels), -1, -1), threshold)
+    for box in index[index >= 0].unique().tolist():
+        medians[box] = flow[index == box].float().median(dim=0).values
+    return medians
+
+
+def box_columns(agents: torch.Tensor, threshold: float, grid: tuple[int, int]) -> torch.Tensor:
+    """The bird's-eye cells [N, 2] (i, j) any of one scene's boxes ``agents`` [K, ≥9] scoring ``threshold`` or more
+    may cover, on a ``grid`` (X, Y) of voxel columns: what :func:`agent_velocities` reads of them."""
+    boxes = agents[agents[:, 3] >= threshold]
+    half_diagonal = boxes[:, 5:7].norm(dim=1) / 2  # how far a box of any yaw reaches in x and y
+    centre = boxes[:, :2] - torch.tensor(RANGE_MIN[:2], device=agents.device)
+    low = ((centre - half_diagonal[:, None]) / VOXEL_SIZE).floor().long().clamp(min=0)
+    high = torch.minimum(((centre + half_diagonal[:, None]) / VOXEL_SIZE).floor().long(),
+                         torch.tensor(grid, device=agents.device) - 1)
+    cells = [torch.cartesian_prod(torch.arange(int(lo[0]), int(hi[0]) + 1, device=agents.device),
+                                  torch.arange(int(lo[1]), int(hi[1]) + 1, device=agents.device))
+             for lo, hi in zip(low, high) if (hi >= lo).all()]
+    return torch.unique(torch.cat(cells).reshape(-1, 2), dim=0) if cells else torch.zeros(0, 2, dtype=torch.long)
 
 
 def fill_agent_flow(flow: torch.Tensor, drawn: torch.Tensor, completed: torch.Tensor, agents: torch.Tensor,

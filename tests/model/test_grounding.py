@@ -294,3 +294,9 @@ def test_completed_agents_read_the_same_at_a_few_voxels_as_in_the_whole_map(scen
     assert torch.equal(readout.label.to(torch.uint8), labels[index])
     assert torch.allclose(readout.flow, flow[index], atol=1e-5)
     assert (readout.probs[: len(picked)].argmax(dim=1) == readout.label[: len(picked)]).all()
+    # A new scene's agents, decoded with its prefill before any map is drawn, move as the whole maps say.
+    alone, drawn = (model.encode(preprocess(scenes[:2], model.config)) for _ in range(2))
+    model.dense_heads(drawn)  # its agents decoded with its whole maps
+    assert torch.allclose(model.objects(alone), model.objects(drawn), atol=1e-5)
+    alone = model.objects(alone)
+    assert (alone[..., 9:].abs().sum(dim=-1) > 0).any()  # some box moves

@@ -120,7 +120,7 @@ def test_a_filled_agent_voxel_moves_as_the_voxels_of_its_box_the_heads_drew():
     flow[0, 113:120, 95:100] = torch.tensor([-3.0, 0.0])  # what the flow head says where it saw no car
     agents = torch.tensor([[[6.4, -1.0, 0.0, 0.9, 0.6, 4.8, 2.0, 1.6, 0.0],
                             [20.0, 9.0, 7.0, 0.8, 0.6, 0.6, 0.6, 1.7, 0.0]]])  # a pedestrian the heads did not draw
-    velocities = agent_velocities(labels, flow, agents)
+    velocities = agent_velocities(labels, flow, agents, threshold=0.5)
     assert velocities.tolist() == [[[5.0, 0.5], [0.0, 0.0]]]
     agents = torch.cat([agents, velocities], dim=-1)
     filled = complete_agents(labels, agents, threshold=0.5)
