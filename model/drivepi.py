@@ -68,6 +68,7 @@ from .heads import (
     agent_velocities,
     box_columns,
     box_medians,
+    column_voxels,
     complete_agents,
     fill_agent_flow,
     in_ego_clearance,
@@ -489,9 +490,7 @@ class DrivePI(PreTrainedModel):
             scenes = torch.full((len(columns),), scene, device=agents.device)
             labels = occupancy.at(inputs, scenes, columns).argmax(dim=-1)  # (N, Z), as decode
             flow = flow_head.at(inputs, scenes, columns).float()  # (N, Z, 2)
-            heights = torch.arange(grid[2], device=agents.device)
-            voxels = torch.cat([columns[:, None].expand(-1, grid[2], -1), heights[None, :, None].expand(len(columns), -1, 1)],
-                               dim=-1).reshape(-1, 3)
+            voxels = column_voxels(columns, grid[2])
             agent = (labels.reshape(-1) < len(MOVABLE_CLASSES)) & ~in_ego_clearance(voxels, grid)
             velocities[scene] = box_medians(voxels[agent], flow.reshape(-1, 2)[agent], agents[scene], threshold)
         return velocities

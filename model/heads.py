@@ -584,23 +584,14 @@ def complete_agents(labels: torch.Tensor, agents: torch.Tensor, threshold: float
     which no LiDAR ray reaches, are the occupancy head's likeliest misses. Equal to :func:`agents_at` voxel by
     voxel (tested), which the answers about one voxel use."""
     labels = labels.clone()
-    grid = torch.tensor(labels.shape[1:], device=labels.device)
+    grid = tuple(labels.shape[1:])
     for scene in range(labels.shape[0]):
         boxes = agents[scene, agents[scene, :, 3] >= threshold]
-        if not len(boxes):
+        columns = box_columns(boxes, threshold, grid[:2]).to(labels.device)
+        if not len(columns):
             continue
-        half_diagonal = boxes[:, 5:7].norm(dim=1) / 2  # how far a box of any yaw reaches in x and y
-        reach = torch.stack([half_diagonal, half_diagonal, boxes[:, 7] / 2], dim=1)
-        centre = boxes[:, [0, 1, 4]] - torch.tensor(RANGE_MIN, device=labels.device)
-        low = ((centre - reach) / VOXEL_SIZE).floor().long()
-        high = ((centre + reach) / VOXEL_SIZE).floor().long()
-        low, high = low.clamp(min=0), torch.minimum(high, grid - 1)
-        candidates = [torch.cartesian_prod(*(torch.arange(int(a), int(b) + 1, device=labels.device) for a, b in zip(lo, hi)))
-                      for lo, hi in zip(low, high) if (hi >= lo).all()]
-        if not candidates:
-            continue
-        voxels = torch.unique(torch.cat(candidates).reshape(-1, 3), dim=0)
-        voxels = voxels[~in_ego_clearance(voxels, tuple(labels.shape[1:]))]
+        voxels = column_voxels(columns, grid[2])
+        voxels = voxels[~in_ego_clearance(voxels, grid)]
         found = agents_at(voxel_centres(voxels), boxes[None].expand(len(voxels), -1, -1), threshold)
         current = labels[scene][tuple(voxels.T)]
         fill = (found >= 0) & (current == FREE_LABEL)
@@ -645,6 +636,13 @@ def box_columns(agents: torch.Tensor, threshold: float, grid: tuple[int, int]) -
                                   torch.arange(int(lo[1]), int(hi[1]) + 1, device=agents.device))
              for lo, hi in zip(low, high) if (hi >= lo).all()]
     return torch.unique(torch.cat(cells).reshape(-1, 2), dim=0) if cells else torch.zeros(0, 2, dtype=torch.long)
+
+
+def column_voxels(columns: torch.Tensor, heights: int) -> torch.Tensor:
+    """The voxels [N · heights, 3] of bird's-eye ``columns`` [N, 2], column by column, bottom up."""
+    z = torch.arange(heights, device=columns.device)
+    return torch.cat([columns[:, None].expand(-1, heights, -1), z[None, :, None].expand(len(columns), -1, 1)],
+                     dim=-1).reshape(-1, 3)
 
 
 def fill_agent_flow(flow: torch.Tensor, drawn: torch.Tensor, completed: torch.Tensor, agents: torch.Tensor,
