@@ -128,9 +128,10 @@ class DrivePIConfig(PreTrainedConfig):
     # The occupancy head also reads the newest sweep's returns per voxel (encoder.voxel_returns, its LidarBranch).
     use_voxel_returns: bool = False
     returns_channels: int = 32
-    # An object head (heads.ObjectHead): agent boxes from a centre heatmap per movable class. A centre scoring
-    # object_threshold or more is an agent to a caption, which then names and counts those instead of the
-    # occupancy's connected groups (None: the groups) and to `drivepi eval`'s object figures (None: 0.3).
+    # An object head (heads.ObjectHead): agent boxes from a centre heatmap per movable class. A caption then names
+    # the centres scoring object_threshold or more and counts every centre by its score (dataengine.describe_detections)
+    # instead of the occupancy's connected groups (None: the groups); `drivepi eval`'s object figures are of the
+    # centres it names (None: 0.3).
     use_object_head: bool = False
     object_threshold: float | None = None
     # The object head also gives each agent's velocity (vx, vy; CenterPoint's), which a caption then states it
