@@ -134,8 +134,8 @@ class DrivePIConfig(PreTrainedConfig):
     # centres it names (None: 0.3).
     use_object_head: bool = False
     object_threshold: float | None = None
-    # The object head also gives each agent's velocity (vx, vy; CenterPoint's), which a caption then states it
-    # moving at (else the flow head's median speed around its centre).
+    # The object head also gives each agent's velocity (vx, vy; CenterPoint's), which captions and filled voxels then
+    # use (else the median flow of the agent voxels drawn in its box: heads.agent_velocities).
     object_velocity: bool = False
     # With an object head: the free voxels inside an agent box scoring this or more take its class (an agent's
     # far side, which no ray reaches; heads.complete_agents). None: the occupancy head's voxels as they are.

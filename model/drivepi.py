@@ -532,7 +532,7 @@ class DrivePI(PreTrainedModel):
             found = box[:, 2].long()
             label = torch.where(fill, found, label)
             flow = torch.where(fill[:, None], box[:, 9:11].to(flow.dtype), flow)  # as fill_agent_flow
-            probs = torch.where(fill[:, None], nn.functional.one_hot(found.clamp(min=0), probs.shape[1]).to(probs), probs)
+            probs = torch.where(fill[:, None], nn.functional.one_hot(found, probs.shape[1]).to(probs), probs)
         return VoxelReadout(probs, label, agents_only(flow, label))
 
     # ------------------------------------------------------------------------------------------ text

@@ -69,7 +69,7 @@ class HeadInputs:
     dense: torch.Tensor | None = None  # [B, C, X, Y]
     motion: torch.Tensor | None = None  # [B, C_b, X·s, Y·s], at the occupancy grid's resolution
     returns: torch.Tensor | None = None  # [B, C_b, X·s, Y·s]
-    agents: torch.Tensor | None = None  # [B, K, 9] the object head's decoded agents, once asked (DrivePI.agents)
+    agents: torch.Tensor | None = None  # [B, K, 11] the object head's decoded agents, once asked (DrivePI.agents)
 
     @property
     def voxel_features(self) -> torch.Tensor:
@@ -549,7 +549,7 @@ class ObjectHead(DenseHead):
         return torch.stack([x, y, label.float(), score, code[:, 2], *sizes.unbind(1), yaw, *velocity], dim=-1)  # (B, K, 9 | 11)
 
 
-# ObjectHead.decode's columns; the last two only with config.object_velocity.
+# The agents' columns (DrivePI.agents): ObjectHead.decode gives the last two only with config.object_velocity.
 AGENT_FIELDS = ("x", "y", "class", "score", "z", "length", "width", "height", "yaw", "vx", "vy")
 
 
@@ -579,7 +579,7 @@ def voxel_centres(voxels: torch.Tensor) -> torch.Tensor:
 
 
 def complete_agents(labels: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:
-    """Occupancy labels [B, X, Y, Z] with the free voxels inside each agent box (``agents`` [B, K, 9] scoring
+    """Occupancy labels [B, X, Y, Z] with the free voxels inside each agent box (``agents`` [B, K, ≥9] scoring
     ``threshold`` or more) given that agent's class, outside the ego's clearance: an agent's far side and inside,
     which no LiDAR ray reaches, are the occupancy head's likeliest misses. Equal to :func:`agents_at` voxel by
     voxel (tested), which the answers about one voxel use."""
@@ -625,7 +625,8 @@ def box_medians(voxels: torch.Tensor, flow: torch.Tensor, agents: torch.Tensor, 
 
 def box_columns(agents: torch.Tensor, threshold: float, grid: tuple[int, int]) -> torch.Tensor:
     """The bird's-eye cells [N, 2] (i, j) any of one scene's boxes ``agents`` [K, ≥9] scoring ``threshold`` or more
-    may cover, on a ``grid`` (X, Y) of voxel columns: what :func:`agent_velocities` reads of them."""
+    may cover, on a ``grid`` (X, Y) of voxel columns: where :func:`complete_agents` and ``DrivePI._box_velocities``
+    look for the boxes' voxels."""
     boxes = agents[agents[:, 3] >= threshold]
     half_diagonal = boxes[:, 5:7].norm(dim=1) / 2  # how far a box of any yaw reaches in x and y
     centre = boxes[:, :2] - torch.tensor(RANGE_MIN[:2], device=agents.device)
