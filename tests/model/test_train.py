@@ -70,7 +70,7 @@ def test_repeated_steps_on_one_batch_lower_every_loss(small_checkpoint, samples)
     model = load_model(small_checkpoint).train()
     optimizer = torch.optim.AdamW(trainable_parameters(model, "finetune"), lr=3e-3)
     history = []
-    for _ in range(12):
+    for _ in range(8):  # lm, occ and ground fall below 0.7 of their start by the 7th step (0.8 asked)
         terms = training_step(model, samples, STAGE_TASKS["finetune"], 6, np.random.default_rng(0))
         optimizer.zero_grad()
         total_loss(terms).backward()
@@ -236,18 +236,24 @@ def test_eval_command_writes_json(tmp_path, small_checkpoint):
     assert set(json.loads(out.read_text())) == {"occupancy", "planning", "text", "scenes"}
 
 
+def train_refusal(argv: list[str]) -> str:
+    """The message ``drivepi train argv`` exits with (in-process: the refusals come before any training, and a
+    ``SystemExit`` message is what the console script prints to stderr with status 1)."""
+    from drivepi.service.cli import main
+
+    with pytest.raises(SystemExit) as refused:
+        main(["train", *argv])
+    return str(refused.value.code)
+
+
 def test_train_command_rejects_unknown_stages(tmp_path):
-    result = subprocess.run([sys.executable, "-c", "from drivepi.service.cli import main; main()", "train", "--out", str(tmp_path),
-                             "--steps", "warmup=3"], capture_output=True, text=True, timeout=120)
-    assert result.returncode != 0 and "warmup" in result.stderr
+    assert "warmup" in train_refusal(["--out", str(tmp_path), "--steps", "warmup=3"])
 
 
 @pytest.mark.parametrize(("rates", "message"), [("heads=fast", "'heads=fast' is not STAGE=RATE"),
                                                 ("heads=0", "must be positive"), ("warmup=1e-3", "warmup")])
 def test_train_command_names_a_bad_learning_rate(tmp_path, rates, message):
-    result = subprocess.run([sys.executable, "-c", "from drivepi.service.cli import main; main()", "train", "--out",
-                             str(tmp_path), "--lr", rates], capture_output=True, text=True, timeout=120)
-    assert result.returncode != 0 and message in result.stderr
+    assert message in train_refusal(["--out", str(tmp_path), "--lr", rates])
 
 
 def test_learning_rates_are_read_by_stage():
@@ -268,8 +274,8 @@ def test_train_command_trains_on_the_named_device(tmp_path, small_checkpoint):
     assert refused.returncode != 0 and "use_bev_skpi: not a DrivePI config field" in refused.stderr
     refusals = [("gpu0", "not a torch device")] + ([] if torch.cuda.is_available() else [("cuda", "no CUDA device")])
     for device, reason in refusals:
-        refused = subprocess.run([*command, "--device", device], capture_output=True, text=True, timeout=120)
-        assert refused.returncode != 0 and f"device: '{device}'" in refused.stderr and reason in refused.stderr
+        message = train_refusal([*command[4:], "--device", device])
+        assert f"device: '{device}'" in message and reason in message
 
 
 def test_the_grounding_probe_reads_the_written_voxels_class(small_checkpoint, samples):
