@@ -89,7 +89,7 @@ def main() -> None:
                 if fill is None:
                     facts["groups"] += agent_facts(*describe_occupancy(grid, flow)[:2], everyone)
                     for threshold in CAPTION_THRESHOLDS:
-                        named = describe_detections(agents[0].numpy(), grid, flow, threshold)
+                        named = describe_detections(agents[0].numpy(), grid, threshold)
                         facts[threshold] += agent_facts(*named[:2], everyone)
                         matches = object_matches(agents[0].numpy(), truth.boxes, truth.box_labels, threshold)
                         for key in OBJECT_COUNTS:

@@ -517,9 +517,9 @@ class SceneAccount:
 def describe_scene(labels: np.ndarray, flow: np.ndarray, objects: np.ndarray | None = None,
                    threshold: float = 0.0) -> SceneAccount:
     """A caption's account of one scene as its occupancy [X, Y, Z] and flow [X, Y, Z, 2] maps show it, its agents
-    the object head's agents ``objects`` [K, ≥4] (``DrivePI.agents``) scoring ``threshold`` or more when given (else the
+    the object head's agents ``objects`` [K, 11] (``DrivePI.agents``) scoring ``threshold`` or more when given (else the
     occupancy's groups)."""
-    contents = describe_occupancy(labels, flow) if objects is None else describe_detections(objects, labels, flow, threshold)
+    contents = describe_occupancy(labels, flow) if objects is None else describe_detections(objects, labels, threshold)
     return SceneAccount(describe_layout(labels), format_contents(*contents))
 
 

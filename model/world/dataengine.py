@@ -251,32 +251,24 @@ def expected_counts(detections: np.ndarray) -> np.ndarray:
     return np.rint(sums).astype(int)
 
 
-def describe_detections(detections: np.ndarray, labels: np.ndarray, flow: np.ndarray, threshold: float,
-                        radius: float = 30.0, max_objects: int = 8) -> tuple[tuple[CaptionObject, ...], dict[str, int], bool, bool]:
-    """What a caption says about the surroundings from an object head's agent centres, with the occupancy grid
-    and its flow: as :func:`describe_occupancy`, but the agents it names are the detected centres
-    (``detections`` [K, ≥4]: x, y in metres, class, score, …) scoring ``threshold`` or more, each moving at its
-    own velocity when the detections carry one (``heads.AGENT_FIELDS`` vx, vy: 11 columns), else at the median
-    flow speed of the movable voxels in the 1.2 m column around it (standing still where the grid holds none);
-    its counts are every centre's :func:`expected_counts`."""
-    kept = detections[detections[:, 3] >= threshold]
-    movable = labels < len(MOVABLE_CLASSES)
-    speeds = np.linalg.norm(flow.astype(np.float64), axis=-1)
+AGENT_COLUMNS = 11  # an agent row as DrivePI.agents gives it (heads.AGENT_FIELDS): x, y, class, score, z, l, w, h, yaw, vx, vy
+
+
+def describe_detections(detections: np.ndarray, labels: np.ndarray, threshold: float, radius: float = 30.0,
+                        max_objects: int = 8) -> tuple[tuple[CaptionObject, ...], dict[str, int], bool, bool]:
+    """What a caption says about the surroundings from an object head's agents, with the occupancy grid for the
+    static hazards: as :func:`describe_occupancy`, but the agents it names are the detected centres
+    (``detections`` [K, 11], ``heads.AGENT_FIELDS``: x, y in metres, class, score, …, vx, vy) scoring
+    ``threshold`` or more, each moving at its own velocity; its counts are every centre's :func:`expected_counts`."""
+    if detections.ndim != 2 or detections.shape[1] != AGENT_COLUMNS:
+        raise ValueError(f"detections: want [K, {AGENT_COLUMNS}] agents (x … vx, vy), got {list(detections.shape)}")
     found: list[tuple[float, CaptionObject]] = []
     counts = {name: int(count) for name, count in zip(MOVABLE_CLASSES, expected_counts(detections)) if count}
-    for row in kept:
-        x, y, name = row[0], row[1], MOVABLE_CLASSES[int(row[2])]
+    for x, y, label, _, *_, vx, vy in detections[detections[:, 3] >= threshold]:
         distance = float(np.hypot(x, y))
-        if distance > radius:
-            continue
-        if len(row) >= 11:
-            speed = float(np.hypot(row[9], row[10]))
-        else:
-            i, j = (int((value - low) / VOXEL_SIZE) for value, low in ((x, RANGE_MIN[0]), (y, RANGE_MIN[1])))
-            window = (slice(max(i - 1, 0), i + 2), slice(max(j - 1, 0), j + 2))
-            near = speeds[window][movable[window]]
-            speed = float(np.median(near)) if len(near) else 0.0
-        found.append((distance, CaptionObject(name, round(distance, 1), _direction(x, y), _speed(speed))))
+        if distance <= radius:
+            speed = _speed(float(np.hypot(vx, vy)))
+            found.append((distance, CaptionObject(MOVABLE_CLASSES[int(label)], round(distance, 1), _direction(x, y), speed)))
     return surroundings(found, counts, labels, max_objects)
 
 

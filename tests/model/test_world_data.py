@@ -223,9 +223,17 @@ def test_pictures(truths):
     assert CLASS_COLORS.shape == (17, 3) and CLASS_COLORS.dtype == np.uint8
 
 
-def test_a_caption_from_agent_centres_counts_neighbours_apart_and_reads_their_flow():
+def agent_rows(*rows: tuple[float, ...]) -> np.ndarray:
+    """Agents as ``DrivePI.agents`` gives them ([K, 11]) from (x, y, class, score[, vx, vy]); the box left zero."""
+    agents = np.zeros((len(rows), 11), dtype=np.float32)
+    for agent, row in zip(agents, rows):
+        agent[:4], agent[9:] = row[:4], row[4:] or (0.0, 0.0)
+    return agents
+
+
+def test_a_caption_from_agent_centres_counts_neighbours_apart_and_states_their_velocity():
     """Two cars parked bumper to bumper make one group of the occupancy but two centres of the object head:
-    the caption counts two, and a moving walker's speed comes from the flow at its centre."""
+    the caption counts two, and a walker moves at its own velocity."""
     from drivepi.model.world.dataengine import describe_detections
 
     labels = np.full(wire.GRID_SHAPE, FREE_LABEL, dtype=np.uint8)
@@ -234,9 +242,9 @@ def test_a_caption_from_agent_centres_counts_neighbours_apart_and_reads_their_fl
     labels[110:132, 95:100, 2:5] = car  # 8.8 m of car along x: two cars touching
     labels[100:102, 120:122, 2:6] = walker  # 8 m to the left
     flow[100:102, 120:122, 2:6] = (1.2, 0.0)
-    detections = np.array([[6.4, -0.9, car, 0.9], [10.8, -0.9, car, 0.7], [0.4, 8.4, walker, 0.8],
-                           [20.0, 20.0, car, 0.1]], dtype=np.float32)  # the last scores below the threshold
-    objects, counts, cones, barriers = describe_detections(detections, labels, flow, threshold=0.3)
+    detections = agent_rows((6.4, -0.9, car, 0.9), (10.8, -0.9, car, 0.7), (0.4, 8.4, walker, 0.8, 1.2, 0.0),
+                            (20.0, 20.0, car, 0.1))  # the last scores below the threshold
+    objects, counts, cones, barriers = describe_detections(detections, labels, threshold=0.3)
     assert counts == {"car": 2, "pedestrian": 1} and not cones and not barriers
     assert [o.name for o in objects] == ["car", "pedestrian", "car"]  # nearest first
     assert objects[0].speed == 0.0 and objects[1].speed == 1.2 and objects[1].direction == "left"
@@ -262,26 +270,23 @@ def test_a_caption_counts_the_agents_its_centres_scores_add_up_to():
     from drivepi.model.world.dataengine import describe_detections, expected_counts
 
     car, truck = wire.CLASSES.index("car"), wire.CLASSES.index("truck")
-    detections = np.array([[5.0, 0.0, car, 0.95], [9.0, 3.0, car, 0.45], [15.0, -3.0, car, 0.5],
-                           [-8.0, 0.0, truck, 0.3], [20.0, 9.0, truck, 0.1]], dtype=np.float32)
+    detections = agent_rows((5.0, 0.0, car, 0.95), (9.0, 3.0, car, 0.45), (15.0, -3.0, car, 0.5),
+                            (-8.0, 0.0, truck, 0.3), (20.0, 9.0, truck, 0.1))
     assert expected_counts(detections).tolist() == [2, 0, 0, 0, 0, 0, 0, 0]  # cars 1.9; trucks 0.4
     labels = np.full(wire.GRID_SHAPE, FREE_LABEL, dtype=np.uint8)
-    objects, counts, _, _ = describe_detections(detections, labels, np.zeros((*wire.GRID_SHAPE, 2), np.float32), 0.5)
+    objects, counts, _, _ = describe_detections(detections, labels, 0.5)
     assert counts == {"car": 2} and [(o.name, o.distance) for o in objects] == [("car", 5.0), ("car", 15.3)]
 
 
-def test_a_caption_states_an_agents_own_velocity_when_the_object_head_gives_one():
-    """With velocities (11 columns) a named agent moves at its own speed, whatever the flow grid around it says."""
+def test_a_caption_states_each_agents_own_velocity_and_refuses_boxes_without_one():
+    """A named agent moves at its own velocity (``DrivePI.agents``' last two columns): the car standing, the walker
+    at 1.3 m/s; boxes without those columns are a clear error, not a caption of standing agents."""
     from drivepi.model.world.dataengine import describe_detections
 
     car, walker = wire.CLASSES.index("car"), wire.CLASSES.index("pedestrian")
     labels = np.full(wire.GRID_SHAPE, FREE_LABEL, dtype=np.uint8)
-    flow = np.zeros((*wire.GRID_SHAPE, 2), dtype=np.float32)
-    labels[110:116, 95:100, 2:5] = car
-    flow[110:116, 95:100, 2:5] = (9.0, 0.0)  # the flow head says the car drives
-    detections = np.zeros((2, 11), dtype=np.float32)
-    detections[0, :4], detections[1, :4] = (6.4, -0.9, car, 0.9), (0.4, 8.4, walker, 0.8)
-    detections[1, 9:] = (1.1, 0.6)  # the walker walks; the car's own velocity is zero
-    objects = describe_detections(detections, labels, flow, threshold=0.5)[0]
+    detections = agent_rows((6.4, -0.9, car, 0.9), (0.4, 8.4, walker, 0.8, 1.1, 0.6))
+    objects = describe_detections(detections, labels, threshold=0.5)[0]
     assert [(o.name, o.speed) for o in objects] == [("car", 0.0), ("pedestrian", 1.3)]
-    assert describe_detections(detections[:, :9], labels, flow, threshold=0.5)[0][0].speed == 9.0  # the flow's
+    with pytest.raises(ValueError, match=r"detections: want \[K, 11\]"):
+        describe_detections(detections[:, :9], labels, threshold=0.5)
