@@ -140,6 +140,10 @@ class DrivePIConfig(PreTrainedConfig):
     # With an object head: the free voxels inside an agent box scoring this or more take its class (an agent's
     # far side, which no ray reaches; heads.complete_agents). None: the occupancy head's voxels as they are.
     agent_fill_threshold: float | None = None
+    # The free voxels up to this many voxels behind a voxel the occupancy head draws of an agent or a traffic cone,
+    # along the ray from the ego at its height, take that voxel's class and flow (a solid's far side, where the
+    # object head has no box; heads.fill_behind). 0: none.
+    fill_behind_depth: int = 0
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50

@@ -51,6 +51,7 @@ from .grounding import (
     describe_scene,
 )
 from .heads import (
+    BEHIND_CLASSES,
     ActionDiffusionHead,
     BranchBlock,
     BranchProjection,
@@ -66,11 +67,13 @@ from .heads import (
     SpatialCondition,
     agent_index_at,
     agent_velocities,
+    behind_sources,
     box_columns,
     box_medians,
     column_voxels,
     complete_agents,
     fill_agent_flow,
+    fill_behind,
     in_ego_clearance,
     voxel_centres,
 )
@@ -418,13 +421,15 @@ class DrivePI(PreTrainedModel):
     def dense_heads(self, prefix: PrefixState) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy labels [B, X, Y, Z] and flow [B, X, Y, Z, 2] from cached vision hidden states."""
         inputs = self.head_inputs(prefix)
-        labels, flow = self._drawn_maps(inputs)
+        drawn, flow = self._drawn_maps(inputs)
+        labels = drawn
         threshold = self.config.agent_fill_threshold
         if threshold is not None and "objects" in self.heads:
-            agents = self.agents(inputs, labels, flow)
-            completed = complete_agents(labels, agents, threshold)
-            flow = fill_agent_flow(flow, labels, completed, agents, threshold)
-            labels = completed
+            agents = self.agents(inputs, drawn, flow)
+            labels = complete_agents(drawn, agents, threshold)
+            flow = fill_agent_flow(flow, drawn, labels, agents, threshold)
+        if self.config.fill_behind_depth:
+            labels, flow = fill_behind(labels, flow, drawn, self.config.fill_behind_depth)
         return labels, agents_only(flow, labels)
 
     def _drawn_maps(self, inputs: HeadInputs) -> tuple[torch.Tensor, torch.Tensor]:
@@ -533,7 +538,40 @@ class DrivePI(PreTrainedModel):
             label = torch.where(fill, found, label)
             flow = torch.where(fill[:, None], box[:, 9:11].to(flow.dtype), flow)  # as fill_agent_flow
             probs = torch.where(fill[:, None], nn.functional.one_hot(found, probs.shape[1]).to(probs), probs)
+        if self.config.fill_behind_depth:  # as dense_heads goes on (fill_behind)
+            open_rows = torch.nonzero((label == FREE_LABEL) & ~clear)[:, 0]
+            source_label, source_flow = self._behind_at(inputs, scenes[open_rows], voxels[open_rows])
+            fill = source_label >= 0
+            rows, found = open_rows[fill], source_label[fill]
+            label[rows], flow[rows] = found, source_flow[fill]
+            probs[rows] = nn.functional.one_hot(found, probs.shape[1]).to(probs)
         return VoxelReadout(probs, label, agents_only(flow, label))
+
+    def _behind_at(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The class and flow :func:`heads.fill_behind` gives each of ``voxels`` [N, 3] (free so far): those of the
+        voxel it is filled from, found among :func:`heads.behind_sources` by the occupancy head's labels there; −1
+        (and zero flow) where none fills it."""
+        grid = tuple(self.config.occupancy_grid)
+        candidates, priority = behind_sources(voxels, self.config.fill_behind_depth, grid)  # (N, W, 3), (N, W)
+        valid = priority >= 0
+        none = torch.full((len(voxels),), -1, dtype=torch.long, device=voxels.device)
+        no_flow = torch.zeros(len(voxels), 2, device=voxels.device)
+        if not valid.any():
+            return none, no_flow
+        cells, cell_scenes = candidates[valid], scenes[:, None].expand_as(priority)[valid]
+        n = torch.arange(len(cells), device=voxels.device)
+        drawn = self.heads["occupancy"].at(inputs, cell_scenes, cells[:, :2])[n, cells[:, 2]].argmax(dim=-1)
+        drawn[in_ego_clearance(cells, grid)] = FREE_LABEL  # as the occupancy head's decode
+        flow = self.heads["flow"].at(inputs, cell_scenes, cells[:, :2])[n, cells[:, 2]].float()
+        never = torch.iinfo(priority.dtype).max
+        ranked = torch.full_like(priority, never)  # the priority of each candidate that is a source
+        ranked[valid] = torch.where(torch.isin(drawn, torch.tensor(BEHIND_CLASSES, device=drawn.device)),
+                                    priority[valid], never)
+        index = torch.full_like(priority, 0)
+        index[valid] = n
+        best = index[torch.arange(len(voxels), device=voxels.device), ranked.argmin(dim=1)]
+        found = ranked.min(dim=1).values < never
+        return torch.where(found, drawn[best], none), torch.where(found[:, None], flow[best], no_flow)
 
     # ------------------------------------------------------------------------------------------ text
 

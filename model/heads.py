@@ -19,6 +19,7 @@ from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from torch import nn
 
 from drivepi.clients.wire import (
+    CLASSES,
     FREE_LABEL,
     MOVABLE_CLASSES,
     NUM_WAYPOINTS,
@@ -644,6 +645,77 @@ def column_voxels(columns: torch.Tensor, heights: int) -> torch.Tensor:
     z = torch.arange(heights, device=columns.device)
     return torch.cat([columns[:, None].expand(-1, heights, -1), z[None, :, None].expand(len(columns), -1, 1)],
                      dim=-1).reshape(-1, 3)
+
+
+# What fill_behind extends: the agents and traffic cones, solids a ray's first return shows only the front of (a
+# cone has no box of the object head's). Static structure is not: extending it gained nothing on tuning scenes.
+BEHIND_CLASSES = (*range(len(MOVABLE_CLASSES)), CLASSES.index("traffic_cone"))
+
+
+def cells_behind(cells: torch.Tensor, step: int) -> torch.Tensor:
+    """The bird's-eye cells [N, 2] ``step`` voxels further from the ego than ``cells`` [N, 2] (i, j), along the ray
+    from the ego's origin through each cell's centre: where a LiDAR ray that ends in a cell goes on to."""
+    centre = torch.tensor(RANGE_MIN[:2], device=cells.device) + VOXEL_SIZE * (cells.float() + 0.5)
+    beyond = centre * (1.0 + step * VOXEL_SIZE / centre.norm(dim=1, keepdim=True))  # no centre is the origin
+    return ((beyond - torch.tensor(RANGE_MIN[:2], device=cells.device)) / VOXEL_SIZE).floor().long()
+
+
+def _flat(voxels: torch.Tensor, grid: tuple[int, int, int]) -> torch.Tensor:
+    return (voxels[:, 0] * grid[1] + voxels[:, 1]) * grid[2] + voxels[:, 2]
+
+
+def _in_grid(cells: torch.Tensor, grid: tuple[int, ...]) -> torch.Tensor:
+    return ((cells >= 0) & (cells < torch.tensor(grid[:2], device=cells.device))).all(dim=-1)
+
+
+def fill_behind(labels: torch.Tensor, flow: torch.Tensor, drawn: torch.Tensor, depth: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``labels`` [B, X, Y, Z] and ``flow`` [B, X, Y, Z, 2] with every voxel still free, outside the ego's clearance,
+    that lies 1 … ``depth`` voxels behind a voxel ``drawn`` [B, X, Y, Z] (the occupancy head's labels) of a
+    ``BEHIND_CLASSES`` class (:func:`cells_behind`, at the same height) given that voxel's class and flow. Where
+    several voxels reach one, the nearest step wins, then the lowest voxel index. Equal to :func:`behind_sources`
+    voxel by voxel (tested), which the answers about one voxel use."""
+    labels, flow = labels.clone(), flow.clone()
+    grid = tuple(labels.shape[1:])
+    size = grid[0] * grid[1] * grid[2]
+    classes = torch.tensor(BEHIND_CLASSES, dtype=drawn.dtype, device=drawn.device)
+    for scene in range(len(labels)):
+        sources = torch.nonzero(torch.isin(drawn[scene], classes))
+        if not len(sources):
+            continue
+        best = torch.full((size,), (depth + 1) * size, dtype=torch.long, device=labels.device)
+        for step in range(1, depth + 1):
+            cells = cells_behind(sources[:, :2], step)
+            inside = _in_grid(cells, grid)
+            target = torch.cat([cells[inside], sources[inside, 2:]], dim=1)
+            best.scatter_reduce_(0, _flat(target, grid), step * size + _flat(sources[inside], grid), reduce="amin")
+        reached = torch.nonzero(best < (depth + 1) * size)[:, 0]
+        voxels = torch.stack([reached // (grid[1] * grid[2]), reached // grid[2] % grid[1], reached % grid[2]], dim=1)
+        source = best[reached] % size
+        source = torch.stack([source // (grid[1] * grid[2]), source // grid[2] % grid[1], source % grid[2]], dim=1)
+        fill = (labels[scene][tuple(voxels.T)] == FREE_LABEL) & ~in_ego_clearance(voxels, grid)
+        voxels, source = voxels[fill], source[fill]
+        labels[scene][tuple(voxels.T)] = drawn[scene][tuple(source.T)]
+        flow[scene][tuple(voxels.T)] = flow[scene][tuple(source.T)]
+    return labels, flow
+
+
+def behind_sources(voxels: torch.Tensor, depth: int, grid: tuple[int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """For each of ``voxels`` [N, 3], the voxels [N, W, 3] at its height that :func:`fill_behind` could fill it from
+    (``depth`` steps reach at most ``depth`` + 1 cells away) and the priority [N, W] of each (step · voxels + index,
+    the lower wins; −1 where one does not reach it or lies off the grid). The caller keeps those of a
+    ``BEHIND_CLASSES`` class and takes the lowest."""
+    reach = torch.arange(-depth - 1, depth + 2, device=voxels.device)
+    offsets = torch.cartesian_prod(reach, reach)  # (W, 2)
+    cells = voxels[:, None, :2] + offsets  # (N, W, 2)
+    candidates = torch.cat([cells, voxels[:, None, 2:].expand(-1, len(offsets), 1)], dim=-1)
+    size = grid[0] * grid[1] * grid[2]
+    flat = _flat(candidates.reshape(-1, 3), grid).view(cells.shape[:2])
+    priority = torch.full(cells.shape[:2], (depth + 1) * size, dtype=torch.long, device=voxels.device)
+    for step in range(1, depth + 1):
+        lands = (cells_behind(cells.reshape(-1, 2), step).view(cells.shape) == voxels[:, None, :2]).all(dim=-1)
+        priority = torch.where(lands, torch.minimum(priority, step * size + flat), priority)
+    priority = torch.where(_in_grid(cells, grid) & (priority < (depth + 1) * size), priority, torch.full_like(priority, -1))
+    return candidates, priority
 
 
 def fill_agent_flow(flow: torch.Tensor, drawn: torch.Tensor, completed: torch.Tensor, agents: torch.Tensor,

@@ -300,3 +300,27 @@ def test_completed_agents_read_the_same_at_a_few_voxels_as_in_the_whole_map(scen
     assert torch.allclose(model.objects(alone), model.objects(drawn), atol=1e-5)
     alone = model.objects(alone)
     assert (alone[..., 9:].abs().sum(dim=-1) > 0).any()  # some box moves
+
+
+def test_voxels_filled_behind_read_the_same_at_a_few_voxels_as_in_the_whole_map(scenes):
+    """With fill_behind_depth, the answers' voxels (read_voxels) say what the completed map says: at filled voxels,
+    next to them (where a step's rounding decides) and anywhere."""
+    from drivepi.model.checkpoint import load_model
+    from drivepi.model.preprocess import preprocess
+
+    model = load_model(DEFAULT_DIR, fill_behind_depth=2).eval()
+    prefix = model.encode(preprocess(scenes[:2], model.config))
+    unfilled = load_model(DEFAULT_DIR).eval().dense_heads(prefix)[0]
+    labels, flow = model.dense_heads(prefix)
+    changed = torch.argwhere(labels != unfilled)
+    assert len(changed) > 100 and (unfilled[tuple(changed.T)] == FREE_LABEL).all()
+    generator = torch.Generator().manual_seed(0)
+    picked = changed[torch.randperm(len(changed), generator=generator)[:200]]
+    beside = picked.clone()
+    beside[:, 1:3] = (beside[:, 1:3] + torch.randint(-2, 3, (len(beside), 2), generator=generator)).clamp(0, 199)
+    anywhere = torch.cat([torch.tensor([[0, 1] * (len(VOXELS) // 2)]).T, torch.tensor(VOXELS)], dim=1)
+    voxels = torch.cat([picked, beside, anywhere])
+    readout = model.read_voxels(model.head_inputs(prefix), voxels[:, 0], voxels[:, 1:])
+    index = tuple(voxels.T)
+    assert torch.equal(readout.label.to(torch.uint8), labels[index])
+    assert torch.allclose(readout.flow, flow[index], atol=1e-5)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from drivepi.clients.wire import FREE_LABEL, GRID_SHAPE, Camera, Scene, WireError
+from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, Camera, Scene, WireError
 from drivepi.model import DrivePIConfig, Prediction, prompts
 from drivepi.model.checkpoint import DEFAULT_DIR, build_model
 from drivepi.model.drivepi import PrefixState, plan_noise
@@ -129,6 +129,26 @@ def test_a_filled_agent_voxel_moves_as_the_voxels_of_its_box_the_heads_drew():
     drawn = labels[0] == 0
     assert torch.equal(moved[0][drawn], flow[0][drawn])  # what the heads drew keeps its own flow
     assert (moved[0, 113:120, 95:100, 6:] == torch.tensor([-3.0, 0.0])).all()  # above the box: not filled, untouched
+
+
+def test_the_voxels_behind_a_drawn_agent_or_cone_take_its_class_and_flow():
+    from drivepi.model.heads import fill_behind
+
+    car, cone, building = CLASSES.index("car"), CLASSES.index("traffic_cone"), CLASSES.index("manmade")
+    drawn = torch.full((1, *GRID_SHAPE), FREE_LABEL, dtype=torch.uint8)
+    flow = torch.zeros(1, *GRID_SHAPE, 2)
+    drawn[0, 120, 100, 3] = car  # straight ahead (x 8.2 m, y 0.2 m): behind it is +x
+    flow[0, 120, 100, 3] = torch.tensor([4.0, 0.0])
+    drawn[0, 100, 130, 2] = cone  # to the left (y 12.2 m): behind it is +y
+    drawn[0, 150, 60, 4] = building  # static structure is left as drawn
+    labels = drawn.clone()
+    labels[0, 122, 100, 3] = CLASSES.index("truck")  # a voxel completion already gave a class keeps it
+    filled, moved = fill_behind(labels, flow, drawn, depth=2)
+    assert filled[0, 121:124, 100, 3].tolist() == [car, CLASSES.index("truck"), FREE_LABEL]
+    assert moved[0, 121, 100, 3].tolist() == [4.0, 0.0]  # the far side moves with the voxel it is filled from
+    assert filled[0, 100, 131:134, 2].tolist() == [cone, cone, FREE_LABEL]
+    assert int((filled != labels).sum()) == 3  # nothing else: not behind the building, not at other heights
+    assert fill_behind(labels, flow, drawn, depth=0)[0].equal(labels)
 
 
 def test_forward_output_and_loss_terms(model, scenes):
