@@ -36,7 +36,7 @@ from drivepi.clients.wire import FREE_LABEL, MOVABLE_CLASSES, NUM_WAYPOINTS, Sce
 
 from .attention import ATTENTION, SharedPrefix
 from .config import DrivePIConfig
-from .encoder import BEVEncoder, motion_image, voxel_returns
+from .encoder import BEVEncoder, motion_image, seen_through, voxel_returns
 from .generation import DEFAULT_PLAN_SEED, GenerationResult, SamplingParams, generate
 from .grounding import (
     EGO_SCALE,
@@ -94,7 +94,8 @@ class PrefixState:
     ``vision_hidden`` [B, N, C_l] is what the dense heads read, with F_bev [B, C, X, Y] as ``bev`` when the
     model's heads read the encoder's map too (``use_bev_skip``; else None); the LiDAR images the heads' branches
     read, uint8: ``motion`` [B, T, X, Y] for the flow head (``motion_time_bins``) and ``returns`` [B, Z, X, Y]
-    for the occupancy head (``use_voxel_returns``). Ego status rides along for the planner.
+    for the occupancy head (``use_voxel_returns``); ``seen`` [B, Z, X, Y], the voxels the newest sweep saw through,
+    which :func:`heads.fill_behind` leaves free (``fill_behind_depth``). Ego status rides along for the planner.
     """
 
     keys: list[torch.Tensor]
@@ -106,6 +107,7 @@ class PrefixState:
     bev: torch.Tensor | None = None
     motion: torch.Tensor | None = None
     returns: torch.Tensor | None = None
+    seen: torch.Tensor | None = None
     # What the heads read, kept once computed outside autograd (DrivePI.head_inputs): the dense neck is a few
     # convolutions over the whole map, too dear to rerun for every question about the same scene.
     heads: HeadInputs | None = field(default=None, repr=False, compare=False)
@@ -380,12 +382,13 @@ class DrivePI(PreTrainedModel):
         )
 
     def lidar_images(self, batch: SceneBatch) -> dict[str, torch.Tensor | None]:
-        """The LiDAR images the heads' branches read (``encoder.motion_image``, ``encoder.voxel_returns``), by
-        PrefixState field; None for a head without a branch."""
+        """The LiDAR images the heads read (``encoder.motion_image``, ``encoder.voxel_returns``, and for
+        ``fill_behind_depth`` ``encoder.seen_through``), by PrefixState field; None where nothing reads one."""
         config, grid = self.config, tuple(self.config.occupancy_grid)
         return {"motion": motion_image(batch, grid[:2], config.motion_time_bins, config.max_time_lag)
                 if config.motion_time_bins else None,
-                "returns": voxel_returns(batch, grid) if config.use_voxel_returns else None}
+                "returns": voxel_returns(batch, grid) if config.use_voxel_returns else None,
+                "seen": seen_through(batch, grid) if config.fill_behind_depth else None}
 
     def lidar_maps(self, images: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor | None]:
         """The heads' LiDAR branch maps of ``images`` (by field), as :class:`HeadInputs` carries them."""
@@ -413,7 +416,7 @@ class DrivePI(PreTrainedModel):
         features = self.bev_decoder(prefix.vision_hidden, prefix.bev)
         dense = None if self.dense_neck is None else self.dense_neck(features, prefix.bev)
         return HeadInputs(features, prefix.ego, prefix.ego_mask, prefix.command, dense,
-                          **self.lidar_maps(prefix.lidar_images))
+                          **self.lidar_maps(prefix.lidar_images), seen=prefix.seen)
 
     # ------------------------------------------------------------------------------------------ heads
 
@@ -429,7 +432,7 @@ class DrivePI(PreTrainedModel):
             labels = complete_agents(drawn, agents, threshold)
             flow = fill_agent_flow(flow, drawn, labels, agents, threshold)
         if self.config.fill_behind_depth:
-            labels, flow = fill_behind(labels, flow, drawn, self.config.fill_behind_depth)
+            labels, flow = fill_behind(labels, flow, drawn, self.config.fill_behind_depth, inputs.seen)
         return labels, agents_only(flow, labels)
 
     def _drawn_maps(self, inputs: HeadInputs) -> tuple[torch.Tensor, torch.Tensor]:
@@ -539,7 +542,10 @@ class DrivePI(PreTrainedModel):
             flow = torch.where(fill[:, None], box[:, 9:11].to(flow.dtype), flow)  # as fill_agent_flow
             probs = torch.where(fill[:, None], nn.functional.one_hot(found, probs.shape[1]).to(probs), probs)
         if self.config.fill_behind_depth:  # as dense_heads goes on (fill_behind)
-            open_rows = torch.nonzero((label == FREE_LABEL) & ~clear)[:, 0]
+            open_ = (label == FREE_LABEL) & ~clear
+            if inputs.seen is not None:  # what the LiDAR saw through stays free
+                open_ &= ~inputs.seen[scenes, voxels[:, 2], voxels[:, 0], voxels[:, 1]]
+            open_rows = torch.nonzero(open_)[:, 0]
             source_label, source_flow = self._behind_at(inputs, scenes[open_rows], voxels[open_rows])
             fill = source_label >= 0
             rows, found = open_rows[fill], source_label[fill]

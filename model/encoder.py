@@ -211,3 +211,41 @@ def voxel_returns(batch: SceneBatch, grid: tuple[int, int, int]) -> torch.Tensor
     ix, iy, iz = (i[keep] for i in index)
     flat = ((batch.point_batch[keep] * grid[2] + iz) * grid[0] + ix) * grid[1] + iy
     return _count_image(flat, (batch.batch_size, grid[2], grid[0], grid[1]))
+
+
+LIDAR_ORIGIN = (0.94, 0.0, 1.84)  # m: nuScenes' LIDAR_TOP in the ego frame, where the newest sweep's rays start
+SEEN_RAY_STEP = VOXEL_SIZE  # m between the samples of a ray: about one a voxel it crosses
+SEEN_BEYOND = 2 * VOXEL_SIZE  # m: a ray counts a voxel as seen through only this far short of its return
+
+
+def seen_through(batch: SceneBatch, grid: tuple[int, int, int], chunk: int = 4096) -> torch.Tensor:
+    """bool [B, Z, X, Y]: the voxels a ray of the newest sweep passed through (sampled every ``SEEN_RAY_STEP``
+    from the LiDAR) at least ``SEEN_BEYOND`` short of its return, and where no return lands. What the LiDAR saw
+    through is free, whatever a completion rule would guess there (``heads.fill_behind``). Written by hand: no
+    library marches rays through a voxel grid in torch."""
+    points = batch.points
+    keep = points[:, 4] < NEWEST_SWEEP_LAG
+    ends, scenes = points[keep, :3].float(), batch.point_batch[keep]
+    origin = torch.tensor(LIDAR_ORIGIN, device=points.device)
+    ray = ends - origin
+    length = ray.norm(dim=1).clamp(min=1e-6)
+    unit = ray / length[:, None]
+    size = (batch.batch_size, grid[2], grid[0], grid[1])
+    seen = torch.zeros(math.prod(size), dtype=torch.bool, device=points.device)
+    low = torch.tensor(RANGE_MIN, device=points.device)
+    high = torch.tensor(grid, device=points.device)
+    for start in range(0, len(ends), chunk):
+        part = slice(start, start + chunk)
+        reach = length[part] - SEEN_BEYOND
+        if not len(reach) or reach.max() <= 0:
+            continue
+        distance = torch.arange(0.0, float(reach.max()), SEEN_RAY_STEP, device=points.device)  # (S,)
+        before = distance[None] < reach[:, None]  # (n, S)
+        samples = origin + unit[part, None] * distance[None, :, None]  # (n, S, 3)
+        index = torch.floor((samples[before] - low) / VOXEL_SIZE).long()
+        inside = ((index >= 0) & (index < high)).all(dim=1)
+        index, scene = index[inside], scenes[part, None].expand_as(before)[before][inside]
+        seen[((scene * grid[2] + index[:, 2]) * grid[0] + index[:, 0]) * grid[1] + index[:, 1]] = True
+    seen = seen.view(size)
+    seen[voxel_returns(batch, grid) > 0] = False
+    return seen

@@ -71,6 +71,7 @@ class HeadInputs:
     motion: torch.Tensor | None = None  # [B, C_b, X·s, Y·s], at the occupancy grid's resolution
     returns: torch.Tensor | None = None  # [B, C_b, X·s, Y·s]
     agents: torch.Tensor | None = None  # [B, K, 11] the object head's decoded agents, once asked (DrivePI.agents)
+    seen: torch.Tensor | None = None  # bool [B, Z, X, Y] the voxels the LiDAR saw through (encoder.seen_through)
 
     @property
     def voxel_features(self) -> torch.Tensor:
@@ -650,14 +651,16 @@ def column_voxels(columns: torch.Tensor, heights: int) -> torch.Tensor:
 # What fill_behind extends: the agents and traffic cones, solids a ray's first return shows only the front of (a
 # cone has no box of the object head's). Static structure is not: extending it gained nothing on tuning scenes.
 BEHIND_CLASSES = (*range(len(MOVABLE_CLASSES)), CLASSES.index("traffic_cone"))
+LIDAR_XY = (0.94, 0.0)  # m: nuScenes' LIDAR_TOP in the ego frame (world.config.LidarConfig's origin)
 
 
 def cells_behind(cells: torch.Tensor, step: int) -> torch.Tensor:
-    """The bird's-eye cells [N, 2] ``step`` voxels further from the ego than ``cells`` [N, 2] (i, j), along the ray
-    from the ego's origin through each cell's centre: where a LiDAR ray that ends in a cell goes on to."""
-    centre = torch.tensor(RANGE_MIN[:2], device=cells.device) + VOXEL_SIZE * (cells.float() + 0.5)
-    beyond = centre * (1.0 + step * VOXEL_SIZE / centre.norm(dim=1, keepdim=True))  # no centre is the origin
-    return ((beyond - torch.tensor(RANGE_MIN[:2], device=cells.device)) / VOXEL_SIZE).floor().long()
+    """The bird's-eye cells [N, 2] ``step`` voxels further from the LiDAR than ``cells`` [N, 2] (i, j), along the
+    ray from the LiDAR (``LIDAR_XY``) through each cell's centre: where a ray that ends in a cell would go on to."""
+    low, lidar = (torch.tensor(xy, device=cells.device) for xy in (RANGE_MIN[:2], LIDAR_XY))
+    ray = low + VOXEL_SIZE * (cells.float() + 0.5) - lidar  # never zero: the LiDAR is at no cell's centre
+    beyond = lidar + ray * (1.0 + step * VOXEL_SIZE / ray.norm(dim=1, keepdim=True))
+    return ((beyond - low) / VOXEL_SIZE).floor().long()
 
 
 def _flat(voxels: torch.Tensor, grid: tuple[int, int, int]) -> torch.Tensor:
@@ -668,12 +671,14 @@ def _in_grid(cells: torch.Tensor, grid: tuple[int, ...]) -> torch.Tensor:
     return ((cells >= 0) & (cells < torch.tensor(grid[:2], device=cells.device))).all(dim=-1)
 
 
-def fill_behind(labels: torch.Tensor, flow: torch.Tensor, drawn: torch.Tensor, depth: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``labels`` [B, X, Y, Z] and ``flow`` [B, X, Y, Z, 2] with every voxel still free, outside the ego's clearance,
-    that lies 1 … ``depth`` voxels behind a voxel ``drawn`` [B, X, Y, Z] (the occupancy head's labels) of a
-    ``BEHIND_CLASSES`` class (:func:`cells_behind`, at the same height) given that voxel's class and flow. Where
-    several voxels reach one, the nearest step wins, then the lowest voxel index. Equal to :func:`behind_sources`
-    voxel by voxel (tested), which the answers about one voxel use."""
+def fill_behind(labels: torch.Tensor, flow: torch.Tensor, drawn: torch.Tensor, depth: int,
+                seen: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``labels`` [B, X, Y, Z] and ``flow`` [B, X, Y, Z, 2] with every voxel still free, outside the ego's clearance
+    and not ``seen`` through by the LiDAR (bool [B, Z, X, Y], ``encoder.seen_through``), that lies 1 … ``depth``
+    voxels behind a voxel ``drawn`` [B, X, Y, Z] (the occupancy head's labels) of a ``BEHIND_CLASSES`` class
+    (:func:`cells_behind`, at the same height) given that voxel's class and flow: a solid's far side. Where several
+    voxels reach one, the nearest step wins, then the lowest voxel index. Equal to :func:`behind_sources` voxel by
+    voxel (tested), which the answers about one voxel use."""
     labels, flow = labels.clone(), flow.clone()
     grid = tuple(labels.shape[1:])
     size = grid[0] * grid[1] * grid[2]
@@ -693,6 +698,8 @@ def fill_behind(labels: torch.Tensor, flow: torch.Tensor, drawn: torch.Tensor, d
         source = best[reached] % size
         source = torch.stack([source // (grid[1] * grid[2]), source // grid[2] % grid[1], source % grid[2]], dim=1)
         fill = (labels[scene][tuple(voxels.T)] == FREE_LABEL) & ~in_ego_clearance(voxels, grid)
+        if seen is not None:
+            fill &= ~seen[scene, voxels[:, 2], voxels[:, 0], voxels[:, 1]]
         voxels, source = voxels[fill], source[fill]
         labels[scene][tuple(voxels.T)] = drawn[scene][tuple(source.T)]
         flow[scene][tuple(voxels.T)] = flow[scene][tuple(source.T)]

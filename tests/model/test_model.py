@@ -132,7 +132,8 @@ def test_a_filled_agent_voxel_moves_as_the_voxels_of_its_box_the_heads_drew():
 
 
 def test_the_voxels_behind_a_drawn_agent_or_cone_take_its_class_and_flow():
-    from drivepi.model.heads import fill_behind
+    from drivepi.model.heads import LIDAR_XY, fill_behind
+    from drivepi.model.world.config import LidarConfig
 
     car, cone, building = CLASSES.index("car"), CLASSES.index("traffic_cone"), CLASSES.index("manmade")
     drawn = torch.full((1, *GRID_SHAPE), FREE_LABEL, dtype=torch.uint8)
@@ -149,6 +150,29 @@ def test_the_voxels_behind_a_drawn_agent_or_cone_take_its_class_and_flow():
     assert filled[0, 100, 131:134, 2].tolist() == [cone, cone, FREE_LABEL]
     assert int((filled != labels).sum()) == 3  # nothing else: not behind the building, not at other heights
     assert fill_behind(labels, flow, drawn, depth=0)[0].equal(labels)
+    seen = torch.zeros(1, GRID_SHAPE[2], *GRID_SHAPE[:2], dtype=torch.bool)
+    seen[0, 2, 100, 132] = True  # a ray passed through the cone's second voxel behind: it stays free
+    assert fill_behind(labels, flow, drawn, 2, seen)[0][0, 100, 131:134, 2].tolist() == [cone, FREE_LABEL, FREE_LABEL]
+    assert LIDAR_XY == LidarConfig().origin[:2]  # behind as the world's LiDAR looks
+
+
+def test_the_voxels_a_ray_passed_through_are_seen_through_and_its_returns_voxel_is_not():
+    from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
+    from drivepi.model.encoder import LIDAR_ORIGIN, SEEN_BEYOND, seen_through
+    from drivepi.model.world.config import LidarConfig
+
+    def index(x: float, axis: int) -> int:
+        return int((x - RANGE_MIN[axis]) // VOXEL_SIZE)
+
+    ahead = [LIDAR_ORIGIN[0] + 10.0, 0.1, LIDAR_ORIGIN[2]]  # one return 10 m straight ahead, at the LiDAR's height
+    behind = [LIDAR_ORIGIN[0] - 10.0, 0.1, LIDAR_ORIGIN[2]]  # an older sweep's: its ray is not the newest sweep's
+    points = np.array([[*ahead, 10.0, 0.0], [*behind, 10.0, 0.1]], dtype=np.float32)
+    seen = seen_through(preprocess([Scene(lidar_points=points)], DrivePIConfig(use_cameras=False)), GRID_SHAPE)[0]
+    assert LIDAR_ORIGIN == LidarConfig().origin
+    row = seen[index(ahead[2], 2), :, index(ahead[1], 1)]  # the ray's height level and column, along x
+    assert row[index(LIDAR_ORIGIN[0] + 0.5, 0) : index(ahead[0] - SEEN_BEYOND - 0.5, 0)].all()  # on the way
+    assert not row[index(ahead[0] - SEEN_BEYOND + VOXEL_SIZE, 0) :].any()  # short of the return, its voxel, beyond
+    assert not row[: index(LIDAR_ORIGIN[0], 0)].any() and int(seen.sum()) == int(row.sum())  # and nothing else
 
 
 def test_forward_output_and_loss_terms(model, scenes):
