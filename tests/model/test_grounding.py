@@ -277,12 +277,12 @@ def test_completed_agents_read_the_same_at_a_few_voxels_as_in_the_whole_map(scen
     from drivepi.model.checkpoint import load_model
     from drivepi.model.preprocess import preprocess
 
-    model = load_model(DEFAULT_DIR, use_object_head=True, agent_fill_threshold=0.0).eval()
+    model = load_model(DEFAULT_DIR, use_object_head=True, agent_fill_threshold=0.0, fill_behind_depth=0).eval()
     with torch.no_grad():
         torch.nn.init.constant_(model.heads["objects"].box.bias, 0.0)
         model.heads["objects"].box.bias[3:6] = torch.tensor([1.6, 0.7, 0.5])  # untrained: 5 × 2 × 1.6 m boxes
     prefix = model.encode(preprocess(scenes[:2], model.config))
-    unfilled = load_model(DEFAULT_DIR).eval().dense_heads(prefix)[0]
+    unfilled = load_model(DEFAULT_DIR, fill_behind_depth=0).eval().dense_heads(prefix)[0]  # the boxes' fill alone
     labels, flow = model.dense_heads(prefix)
     changed = torch.argwhere(labels != unfilled)
     assert len(changed) > 100 and (unfilled[tuple(changed.T)] == FREE_LABEL).all()  # only free voxels were filled
@@ -310,7 +310,7 @@ def test_voxels_filled_behind_read_the_same_at_a_few_voxels_as_in_the_whole_map(
 
     model = load_model(DEFAULT_DIR, fill_behind_depth=2).eval()
     prefix = model.encode(preprocess(scenes[:2], model.config))
-    unfilled = load_model(DEFAULT_DIR).eval().dense_heads(prefix)[0]
+    unfilled = load_model(DEFAULT_DIR, fill_behind_depth=0).eval().dense_heads(prefix)[0]
     labels, flow = model.dense_heads(prefix)
     changed = torch.argwhere(labels != unfilled)
     assert len(changed) > 100 and (unfilled[tuple(changed.T)] == FREE_LABEL).all()

@@ -186,11 +186,16 @@ def test_forward_output_and_loss_terms(model, scenes):
         dense = None if model.dense_neck is None else model.dense_neck(out.features, encode(model, scenes[:1]).bev)
         inputs = HeadInputs(out.features, batch.ego, batch.ego_mask, batch.command, dense,
                             **model.lidar_maps(model.lidar_images(batch)))
-        labels = model.heads["occupancy"].decode(model.heads["occupancy"](inputs), inputs)
+        labels = drawn = model.heads["occupancy"].decode(model.heads["occupancy"](inputs), inputs)
         if model.config.agent_fill_threshold is not None:  # the route completes the agents the object head finds
             from drivepi.model.heads import complete_agents
 
-            labels = complete_agents(labels, model.agents(inputs), model.config.agent_fill_threshold)
+            labels = complete_agents(drawn, model.agents(inputs), model.config.agent_fill_threshold)
+        if model.config.fill_behind_depth:  # and fills behind them where the LiDAR did not see through
+            from drivepi.model.heads import fill_behind
+
+            labels = fill_behind(labels, torch.zeros(*labels.shape, 2), drawn, model.config.fill_behind_depth,
+                                 model.lidar_images(batch)["seen"])[0]
         assert torch.equal(labels, model.dense_heads(encode(model, scenes[:1]))[0])
         targets = DenseTargets(labels.long(), torch.zeros(1, *GRID_SHAPE, 2), torch.zeros(1, 6, 2))
         terms = model(batch, targets=targets).losses
