@@ -79,7 +79,7 @@ def main() -> None:
                 labels = drawn if fill is None else complete_agents(drawn, agents, fill)
                 moving = flow_all if fill is None else fill_agent_flow(flow_all, drawn, labels, agents, fill)
                 if model.config.fill_behind_depth:  # what the route's map then does too (DrivePI.dense_heads)
-                    labels, moving = fill_behind(labels, moving, drawn, model.config.fill_behind_depth)
+                    labels, moving = fill_behind(labels, moving, drawn, model.config.fill_behind_depth, inputs.seen)
                 grid, flow = labels[0].numpy(), agents_only(moving, labels)[0].numpy()
                 rays[fill].update(grid, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
                 voxels[fill].update(grid, truth.labels)
