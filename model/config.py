@@ -141,8 +141,8 @@ class DrivePIConfig(PreTrainedConfig):
     # far side, which no ray reaches; heads.complete_agents). None: the occupancy head's voxels as they are.
     agent_fill_threshold: float | None = None
     # The free voxels up to this many voxels behind a voxel the occupancy head draws of an agent or a traffic cone,
-    # along the ray from the ego at its height, take that voxel's class and flow (a solid's far side, where the
-    # object head has no box; heads.fill_behind). 0: none.
+    # along the LiDAR's ray at its height, take that voxel's class and flow, except where the newest sweep saw
+    # through (a solid's far side, where the object head has no box; heads.fill_behind). 0: none.
     fill_behind_depth: int = 0
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
