@@ -379,16 +379,21 @@ class DrivePI(PreTrainedModel):
             keys=[layer.keys for layer in cache.layers], values=[layer.values for layer in cache.layers],
             vision_hidden=vision, ego=batch.ego, ego_mask=batch.ego_mask, command=batch.command,
             bev=bev if self.bev_decoder.skip is not None else None, **self.lidar_images(batch),
+            seen=self.seen_image(batch),
         )
 
     def lidar_images(self, batch: SceneBatch) -> dict[str, torch.Tensor | None]:
-        """The LiDAR images the heads read (``encoder.motion_image``, ``encoder.voxel_returns``, and for
-        ``fill_behind_depth`` ``encoder.seen_through``), by PrefixState field; None where nothing reads one."""
+        """The LiDAR images the heads' branches read (``encoder.motion_image``, ``encoder.voxel_returns``), by
+        PrefixState field; None for a head without a branch."""
         config, grid = self.config, tuple(self.config.occupancy_grid)
         return {"motion": motion_image(batch, grid[:2], config.motion_time_bins, config.max_time_lag)
                 if config.motion_time_bins else None,
-                "returns": voxel_returns(batch, grid) if config.use_voxel_returns else None,
-                "seen": seen_through(batch, grid) if config.fill_behind_depth else None}
+                "returns": voxel_returns(batch, grid) if config.use_voxel_returns else None}
+
+    def seen_image(self, batch: SceneBatch) -> torch.Tensor | None:
+        """The voxels the LiDAR saw through (``encoder.seen_through``), which the fill behind leaves free; None
+        without ``fill_behind_depth``. Only the answers read it (:meth:`read_voxels`, :meth:`dense_heads`)."""
+        return seen_through(batch, tuple(self.config.occupancy_grid)) if self.config.fill_behind_depth else None
 
     def lidar_maps(self, images: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor | None]:
         """The heads' LiDAR branch maps of ``images`` (by field), as :class:`HeadInputs` carries them."""
@@ -524,12 +529,8 @@ class DrivePI(PreTrainedModel):
     def read_voxels(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor) -> VoxelReadout:
         """The occupancy and flow heads at ``voxels`` [N, 3] of scenes ``scenes`` [N]: what their routes return there."""
         n = torch.arange(len(voxels), device=voxels.device)
-        occupancy, flow_head = self.heads["occupancy"], self.heads["flow"]
-        logits = occupancy.at(inputs, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
-        flow = flow_head.at(inputs, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
-        label = logits.argmax(dim=-1)
+        logits, label, flow = self._drawn_at(inputs, scenes, voxels)
         clear = in_ego_clearance(voxels, tuple(self.config.occupancy_grid))
-        label[clear] = FREE_LABEL
         probs = logits.softmax(dim=-1)
         threshold = self.config.agent_fill_threshold
         if threshold is not None and "objects" in self.heads:  # as dense_heads completes the map (complete_agents)
@@ -553,6 +554,17 @@ class DrivePI(PreTrainedModel):
             probs[rows] = nn.functional.one_hot(found, probs.shape[1]).to(probs)
         return VoxelReadout(probs, label, agents_only(flow, label))
 
+    def _drawn_at(self, inputs: HeadInputs, scenes: torch.Tensor,
+                  voxels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`_drawn_maps` at ``voxels`` [N, 3] of scenes ``scenes`` [N] alone: the occupancy head's logits
+        [N, classes] and labels [N] (free in the ego's clearance, as its decode) and the flow head's flow [N, 2]."""
+        n = torch.arange(len(voxels), device=voxels.device)
+        logits = self.heads["occupancy"].at(inputs, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
+        flow = self.heads["flow"].at(inputs, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
+        label = logits.argmax(dim=-1)
+        label[in_ego_clearance(voxels, tuple(self.config.occupancy_grid))] = FREE_LABEL
+        return logits, label, flow
+
     def _behind_at(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The class and flow :func:`heads.fill_behind` gives each of ``voxels`` [N, 3] (free so far): those of the
         voxel it is filled from, found among :func:`heads.behind_sources` by the occupancy head's labels there; −1
@@ -564,17 +576,14 @@ class DrivePI(PreTrainedModel):
         no_flow = torch.zeros(len(voxels), 2, device=voxels.device)
         if not valid.any():
             return none, no_flow
-        cells, cell_scenes = candidates[valid], scenes[:, None].expand_as(priority)[valid]
-        n = torch.arange(len(cells), device=voxels.device)
-        drawn = self.heads["occupancy"].at(inputs, cell_scenes, cells[:, :2])[n, cells[:, 2]].argmax(dim=-1)
-        drawn[in_ego_clearance(cells, grid)] = FREE_LABEL  # as the occupancy head's decode
-        flow = self.heads["flow"].at(inputs, cell_scenes, cells[:, :2])[n, cells[:, 2]].float()
+        cells = candidates[valid]
+        _, drawn, flow = self._drawn_at(inputs, scenes[:, None].expand_as(priority)[valid], cells)
         never = torch.iinfo(priority.dtype).max
         ranked = torch.full_like(priority, never)  # the priority of each candidate that is a source
         ranked[valid] = torch.where(torch.isin(drawn, torch.tensor(BEHIND_CLASSES, device=drawn.device)),
                                     priority[valid], never)
         index = torch.full_like(priority, 0)
-        index[valid] = n
+        index[valid] = torch.arange(len(cells), device=voxels.device)
         best = index[torch.arange(len(voxels), device=voxels.device), ranked.argmin(dim=1)]
         found = ranked.min(dim=1).values < never
         return torch.where(found, drawn[best], none), torch.where(found[:, None], flow[best], no_flow)
@@ -784,10 +793,10 @@ class DrivePI(PreTrainedModel):
         groups = [] if text_ids is None else [text_ids] if isinstance(text_ids, torch.Tensor) else list(text_ids)
         slots = [answer_slots] if isinstance(answer_slots, torch.Tensor) or answer_slots is None else list(answer_slots)
         if isinstance(scenes, PrefixState):
-            prefix, bev, images = scenes, scenes.bev, scenes.lidar_images
+            prefix, bev, images, seen = scenes, scenes.bev, scenes.lidar_images, scenes.seen
             features = self.bev_decoder(scenes.vision_hidden, bev)
         else:
-            images = self.lidar_images(scenes)
+            images, seen = self.lidar_images(scenes), self.seen_image(scenes) if groups else None
             cache = DynamicCache(config=self.config.text_config) if groups else None
             _, vision, bev = self._prefix(scenes, cache)
             features = self.bev_decoder(vision.detach() if detach_dense else vision, bev)
@@ -802,7 +811,8 @@ class DrivePI(PreTrainedModel):
                 if loss_heads is None or name in loss_heads:
                     output.losses.update(head.loss(inputs, targets))
         text_inputs = HeadInputs(features.detach(), scenes.ego, scenes.ego_mask, scenes.command,
-                                 *(None if t is None else t.detach() for t in (dense, inputs.motion, inputs.returns)))
+                                 *(None if t is None else t.detach() for t in (dense, inputs.motion, inputs.returns)),
+                                 seen=seen)
         for ids, group_slots in zip(groups, slots * len(groups) if len(slots) == 1 else slots):
             output.text.append(self._text_rows(prefix, ids, group_slots, text_inputs, noise))
         return output

@@ -30,6 +30,7 @@ from drivepi.clients.wire import (
 
 from . import losses
 from .config import DrivePIConfig
+from .encoder import LIDAR_ORIGIN
 from .preprocess import EGO_FEATURES, NO_COMMAND
 
 # The ego car (nuScenes' Renault Zoe, x from the rear axle) up to its roof LiDAR. Occupancy describes the
@@ -651,13 +652,13 @@ def column_voxels(columns: torch.Tensor, heights: int) -> torch.Tensor:
 # What fill_behind extends: the agents and traffic cones, solids a ray's first return shows only the front of (a
 # cone has no box of the object head's). Static structure is not: extending it gained nothing on tuning scenes.
 BEHIND_CLASSES = (*range(len(MOVABLE_CLASSES)), CLASSES.index("traffic_cone"))
-LIDAR_XY = (0.94, 0.0)  # m: nuScenes' LIDAR_TOP in the ego frame (world.config.LidarConfig's origin)
 
 
 def cells_behind(cells: torch.Tensor, step: int) -> torch.Tensor:
     """The bird's-eye cells [N, 2] ``step`` voxels further from the LiDAR than ``cells`` [N, 2] (i, j), along the
-    ray from the LiDAR (``LIDAR_XY``) through each cell's centre: where a ray that ends in a cell would go on to."""
-    low, lidar = (torch.tensor(xy, device=cells.device) for xy in (RANGE_MIN[:2], LIDAR_XY))
+    ray from the LiDAR (``encoder.LIDAR_ORIGIN``) through each cell's centre: where a ray that ends in a cell would
+    go on to."""
+    low, lidar = (torch.tensor(xy, device=cells.device) for xy in (RANGE_MIN[:2], LIDAR_ORIGIN[:2]))
     ray = low + VOXEL_SIZE * (cells.float() + 0.5) - lidar  # never zero: the LiDAR is at no cell's centre
     beyond = lidar + ray * (1.0 + step * VOXEL_SIZE / ray.norm(dim=1, keepdim=True))
     return ((beyond - low) / VOXEL_SIZE).floor().long()
@@ -665,6 +666,10 @@ def cells_behind(cells: torch.Tensor, step: int) -> torch.Tensor:
 
 def _flat(voxels: torch.Tensor, grid: tuple[int, int, int]) -> torch.Tensor:
     return (voxels[:, 0] * grid[1] + voxels[:, 1]) * grid[2] + voxels[:, 2]
+
+
+def _unflat(flat: torch.Tensor, grid: tuple[int, int, int]) -> torch.Tensor:
+    return torch.stack([flat // (grid[1] * grid[2]), flat // grid[2] % grid[1], flat % grid[2]], dim=1)
 
 
 def _in_grid(cells: torch.Tensor, grid: tuple[int, ...]) -> torch.Tensor:
@@ -694,9 +699,7 @@ def fill_behind(labels: torch.Tensor, flow: torch.Tensor, drawn: torch.Tensor, d
             target = torch.cat([cells[inside], sources[inside, 2:]], dim=1)
             best.scatter_reduce_(0, _flat(target, grid), step * size + _flat(sources[inside], grid), reduce="amin")
         reached = torch.nonzero(best < (depth + 1) * size)[:, 0]
-        voxels = torch.stack([reached // (grid[1] * grid[2]), reached // grid[2] % grid[1], reached % grid[2]], dim=1)
-        source = best[reached] % size
-        source = torch.stack([source // (grid[1] * grid[2]), source // grid[2] % grid[1], source % grid[2]], dim=1)
+        voxels, source = _unflat(reached, grid), _unflat(best[reached] % size, grid)
         fill = (labels[scene][tuple(voxels.T)] == FREE_LABEL) & ~in_ego_clearance(voxels, grid)
         if seen is not None:
             fill &= ~seen[scene, voxels[:, 2], voxels[:, 0], voxels[:, 1]]

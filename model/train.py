@@ -309,7 +309,8 @@ class PrefixCache:
             nearby = model.describe_scene(prefix).surroundings  # the caption's head-written part, fixed while the heads are
             tensors = {"vision_hidden": prefix.vision_hidden, "ego": prefix.ego, "ego_mask": prefix.ego_mask,
                        "command": prefix.command,
-                       **{name: t for name, t in (("bev", prefix.bev), ("motion", prefix.motion), ("returns", prefix.returns))
+                       **{name: t for name, t in (("bev", prefix.bev), ("motion", prefix.motion), ("returns", prefix.returns),
+                                                    ("seen", prefix.seen))
                           if t is not None}}
             for layer, (k, v) in enumerate(zip(prefix.keys, prefix.values)):
                 tensors[f"keys.{layer}"], tensors[f"values.{layer}"] = k, v
@@ -379,7 +380,8 @@ class PrefixCache:
             t = {name: handle.get_tensor(name).to(device) for name in handle.keys()}
         layers = range(sum(name.startswith("keys.") for name in t))
         return PrefixState([t[f"keys.{i}"] for i in layers], [t[f"values.{i}"] for i in layers], t["vision_hidden"],
-                           t["ego"], t["ego_mask"], t["command"], t.get("bev"), t.get("motion"), t.get("returns"))
+                           t["ego"], t["ego_mask"], t["command"], t.get("bev"), t.get("motion"), t.get("returns"),
+                           t.get("seen"))
 
 
 def without_history(motion: torch.Tensor, scenes: np.ndarray) -> torch.Tensor:

@@ -132,8 +132,7 @@ def test_a_filled_agent_voxel_moves_as_the_voxels_of_its_box_the_heads_drew():
 
 
 def test_the_voxels_behind_a_drawn_agent_or_cone_take_its_class_and_flow():
-    from drivepi.model.heads import LIDAR_XY, fill_behind
-    from drivepi.model.world.config import LidarConfig
+    from drivepi.model.heads import fill_behind
 
     car, cone, building = CLASSES.index("car"), CLASSES.index("traffic_cone"), CLASSES.index("manmade")
     drawn = torch.full((1, *GRID_SHAPE), FREE_LABEL, dtype=torch.uint8)
@@ -153,7 +152,6 @@ def test_the_voxels_behind_a_drawn_agent_or_cone_take_its_class_and_flow():
     seen = torch.zeros(1, GRID_SHAPE[2], *GRID_SHAPE[:2], dtype=torch.bool)
     seen[0, 2, 100, 132] = True  # a ray passed through the cone's second voxel behind: it stays free
     assert fill_behind(labels, flow, drawn, 2, seen)[0][0, 100, 131:134, 2].tolist() == [cone, FREE_LABEL, FREE_LABEL]
-    assert LIDAR_XY == LidarConfig().origin[:2]  # behind as the world's LiDAR looks
 
 
 def test_the_voxels_a_ray_passed_through_are_seen_through_and_its_returns_voxel_is_not():
@@ -195,7 +193,7 @@ def test_forward_output_and_loss_terms(model, scenes):
             from drivepi.model.heads import fill_behind
 
             labels = fill_behind(labels, torch.zeros(*labels.shape, 2), drawn, model.config.fill_behind_depth,
-                                 model.lidar_images(batch)["seen"])[0]
+                                 model.seen_image(batch))[0]
         assert torch.equal(labels, model.dense_heads(encode(model, scenes[:1]))[0])
         targets = DenseTargets(labels.long(), torch.zeros(1, *GRID_SHAPE, 2), torch.zeros(1, 6, 2))
         terms = model(batch, targets=targets).losses
