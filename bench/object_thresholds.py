@@ -68,9 +68,7 @@ def main() -> None:
     with torch.no_grad():
         for seed, scene, truth in held_out_scenes(EvalConfig(num_scenes=args.scenes, seed=args.seed)):
             inputs = model.head_inputs(model.encode(preprocess([scene], model.config)))
-            occupancy, flow_head = model.heads["occupancy"], model.heads["flow"]
-            drawn = occupancy.decode(occupancy(inputs), inputs)
-            flow_all = flow_head.decode(flow_head(inputs), inputs)
+            drawn, flow_all = model.drawn_maps(inputs)
             agents = model.agents(inputs, drawn, flow_all)
             records = [r for r in generate_qa(truth, np.random.default_rng(seed), QAConfig(num_status=8, num_class=8))
                        if r["task"] in ("status", "class")]

@@ -429,7 +429,7 @@ class DrivePI(PreTrainedModel):
     def dense_heads(self, prefix: PrefixState) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy labels [B, X, Y, Z] and flow [B, X, Y, Z, 2] from cached vision hidden states."""
         inputs = self.head_inputs(prefix)
-        drawn, flow = self._drawn_maps(inputs)
+        drawn, flow = self.drawn_maps(inputs)
         labels = drawn
         threshold = self.config.agent_fill_threshold
         if threshold is not None and "objects" in self.heads:
@@ -440,7 +440,7 @@ class DrivePI(PreTrainedModel):
             labels, flow = fill_behind(labels, flow, drawn, self.config.fill_behind_depth, inputs.seen)
         return labels, agents_only(flow, labels)
 
-    def _drawn_maps(self, inputs: HeadInputs) -> tuple[torch.Tensor, torch.Tensor]:
+    def drawn_maps(self, inputs: HeadInputs) -> tuple[torch.Tensor, torch.Tensor]:
         """The occupancy head's labels and the flow head's flow at every voxel, before any completion."""
         occupancy, flow = self.heads["occupancy"], self.heads["flow"]
         return occupancy.decode(occupancy(inputs), inputs), flow.decode(flow(inputs), inputs)
@@ -556,7 +556,7 @@ class DrivePI(PreTrainedModel):
 
     def _drawn_at(self, inputs: HeadInputs, scenes: torch.Tensor,
                   voxels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`_drawn_maps` at ``voxels`` [N, 3] of scenes ``scenes`` [N] alone: the occupancy head's logits
+        """:meth:`drawn_maps` at ``voxels`` [N, 3] of scenes ``scenes`` [N] alone: the occupancy head's logits
         [N, classes] and labels [N] (free in the ego's clearance, as its decode) and the flow head's flow [N, 2]."""
         n = torch.arange(len(voxels), device=voxels.device)
         logits = self.heads["occupancy"].at(inputs, scenes, voxels[:, :2])[n, voxels[:, 2]].float()
