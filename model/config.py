@@ -144,6 +144,9 @@ class DrivePIConfig(PreTrainedConfig):
     # along the LiDAR's ray at its height, take that voxel's class and flow, except where the newest sweep saw
     # through (a solid's far side, where the object head has no box; heads.fill_behind). 0: none.
     fill_behind_depth: int = 0
+    # What the occupancy head (and the completions above) draw where the newest sweep saw clear through, away from
+    # every return and above the road (encoder.SEEN_CLEAR), is free (heads.carve_seen).
+    carve_seen_through: bool = False
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50

@@ -36,7 +36,7 @@ from drivepi.clients.wire import FREE_LABEL, MOVABLE_CLASSES, NUM_WAYPOINTS, Sce
 
 from .attention import ATTENTION, SharedPrefix
 from .config import DrivePIConfig
-from .encoder import BEVEncoder, motion_image, seen_through, voxel_returns
+from .encoder import SEEN_CLEAR, BEVEncoder, motion_image, seen_through, voxel_returns
 from .generation import DEFAULT_PLAN_SEED, GenerationResult, SamplingParams, generate
 from .grounding import (
     EGO_SCALE,
@@ -70,6 +70,7 @@ from .heads import (
     behind_sources,
     box_columns,
     box_medians,
+    carve_seen,
     column_voxels,
     complete_agents,
     fill_agent_flow,
@@ -94,8 +95,9 @@ class PrefixState:
     ``vision_hidden`` [B, N, C_l] is what the dense heads read, with F_bev [B, C, X, Y] as ``bev`` when the
     model's heads read the encoder's map too (``use_bev_skip``; else None); the LiDAR images the heads' branches
     read, uint8: ``motion`` [B, T, X, Y] for the flow head (``motion_time_bins``) and ``returns`` [B, Z, X, Y]
-    for the occupancy head (``use_voxel_returns``); ``seen`` [B, Z, X, Y], the voxels the newest sweep saw through,
-    which :func:`heads.fill_behind` leaves free (``fill_behind_depth``). Ego status rides along for the planner.
+    for the occupancy head (``use_voxel_returns``); ``seen`` [B, Z, X, Y], how the newest sweep saw through each
+    voxel (``encoder.seen_through``), which :func:`heads.fill_behind` leaves free and :func:`heads.carve_seen`
+    empties. Ego status rides along for the planner.
     """
 
     keys: list[torch.Tensor]
@@ -391,9 +393,11 @@ class DrivePI(PreTrainedModel):
                 "returns": voxel_returns(batch, grid) if config.use_voxel_returns else None}
 
     def seen_image(self, batch: SceneBatch) -> torch.Tensor | None:
-        """The voxels the LiDAR saw through (``encoder.seen_through``), which the fill behind leaves free; None
-        without ``fill_behind_depth``. Only the answers read it (:meth:`read_voxels`, :meth:`dense_heads`)."""
-        return seen_through(batch, tuple(self.config.occupancy_grid)) if self.config.fill_behind_depth else None
+        """How the LiDAR saw through each voxel (``encoder.seen_through``), which the fill behind leaves free and
+        the carve empties; None without ``fill_behind_depth`` or ``carve_seen_through``. Only the answers read it
+        (:meth:`read_voxels`, :meth:`dense_heads`)."""
+        wanted = self.config.fill_behind_depth or self.config.carve_seen_through
+        return seen_through(batch, tuple(self.config.occupancy_grid)) if wanted else None
 
     def lidar_maps(self, images: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor | None]:
         """The heads' LiDAR branch maps of ``images`` (by field), as :class:`HeadInputs` carries them."""
@@ -438,6 +442,8 @@ class DrivePI(PreTrainedModel):
             flow = fill_agent_flow(flow, drawn, labels, agents, threshold)
         if self.config.fill_behind_depth:
             labels, flow = fill_behind(labels, flow, drawn, self.config.fill_behind_depth, inputs.seen)
+        if self.config.carve_seen_through and inputs.seen is not None:
+            labels = carve_seen(labels, inputs.seen)
         return labels, agents_only(flow, labels)
 
     def drawn_maps(self, inputs: HeadInputs) -> tuple[torch.Tensor, torch.Tensor]:
@@ -545,13 +551,17 @@ class DrivePI(PreTrainedModel):
         if self.config.fill_behind_depth:  # as dense_heads goes on (fill_behind)
             open_ = (label == FREE_LABEL) & ~clear
             if inputs.seen is not None:  # what the LiDAR saw through stays free
-                open_ &= ~inputs.seen[scenes, voxels[:, 2], voxels[:, 0], voxels[:, 1]]
+                open_ &= inputs.seen[scenes, voxels[:, 2], voxels[:, 0], voxels[:, 1]] == 0
             open_rows = torch.nonzero(open_)[:, 0]
             source_label, source_flow = self._behind_at(inputs, scenes[open_rows], voxels[open_rows])
             fill = source_label >= 0
             rows, found = open_rows[fill], source_label[fill]
             label[rows], flow[rows] = found, source_flow[fill]
             probs[rows] = nn.functional.one_hot(found, probs.shape[1]).to(probs)
+        if self.config.carve_seen_through and inputs.seen is not None:  # as dense_heads ends (carve_seen)
+            carved = inputs.seen[scenes, voxels[:, 2], voxels[:, 0], voxels[:, 1]] == SEEN_CLEAR
+            label = label.masked_fill(carved, FREE_LABEL)
+            probs[carved] = nn.functional.one_hot(label[carved], probs.shape[1]).to(probs)
         return VoxelReadout(probs, label, agents_only(flow, label))
 
     def _drawn_at(self, inputs: HeadInputs, scenes: torch.Tensor,

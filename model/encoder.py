@@ -216,13 +216,23 @@ def voxel_returns(batch: SceneBatch, grid: tuple[int, int, int]) -> torch.Tensor
 LIDAR_ORIGIN = (0.94, 0.0, 1.84)  # m: nuScenes' LIDAR_TOP in the ego frame, where the newest sweep's rays start
 SEEN_RAY_STEP = VOXEL_SIZE  # m between the samples of a ray: about one a voxel it crosses
 SEEN_BEYOND = 2 * VOXEL_SIZE  # m: a ray counts a voxel as seen through only this far short of its return
+SEEN_MIN_RAYS = 2  # rays that must pass a voxel: one ray grazing its corner is weak evidence of free space
+GROUND_LAYER = int(-RANGE_MIN[2] // VOXEL_SIZE)  # the voxel layer holding z = 0, the road's surface
+# The levels of the seen-through image (``seen_through``): what the completion rules may do at a voxel.
+SEEN_THROUGH = 1  # passed by rays: the fill behind (heads.fill_behind) leaves it free
+SEEN_CLEAR = 2  # and away from every return and above the road: what the occupancy head draws there is carved
 
 
 def seen_through(batch: SceneBatch, grid: tuple[int, int, int], chunk: int = 4096) -> torch.Tensor:
-    """bool [B, Z, X, Y]: the voxels a ray of the newest sweep passed through (sampled every ``SEEN_RAY_STEP``
-    from the LiDAR) at least ``SEEN_BEYOND`` short of its return, and where no return lands. What the LiDAR saw
-    through is free, whatever a completion rule would guess there (``heads.fill_behind``). Written by hand: no
-    library marches rays through a voxel grid in torch."""
+    """uint8 [B, Z, X, Y]: ``SEEN_THROUGH`` at the voxels ``SEEN_MIN_RAYS`` rays of the newest sweep passed
+    through (sampled every ``SEEN_RAY_STEP`` from the LiDAR) at least ``SEEN_BEYOND`` short of their return, and
+    where no return lands; ``SEEN_CLEAR`` where, besides, no return lands in the 3×3 voxels around it at its
+    height and it lies above the road's layer; 0 elsewhere.
+
+    What the LiDAR saw through is free, whatever a completion rule guesses there. Next to a return (a surface)
+    a voxel is often partly an object's, which a ray can pass beside, and the road's layer holds the ground a
+    ray grazes before its return: those are only kept from the fill. Written by hand: no library marches rays
+    through a voxel grid in torch."""
     points = batch.points
     keep = points[:, 4] < NEWEST_SWEEP_LAG
     ends, scenes = points[keep, :3].float(), batch.point_batch[keep]
@@ -231,21 +241,30 @@ def seen_through(batch: SceneBatch, grid: tuple[int, int, int], chunk: int = 409
     length = ray.norm(dim=1).clamp(min=1e-6)
     unit = ray / length[:, None]
     size = (batch.batch_size, grid[2], grid[0], grid[1])
-    seen = torch.zeros(math.prod(size), dtype=torch.bool, device=points.device)
     low = torch.tensor(RANGE_MIN, device=points.device)
     high = torch.tensor(grid, device=points.device)
+    passes = []  # the flat voxel of each (ray, voxel it passes) pair
     for start in range(0, len(ends), chunk):
         part = slice(start, start + chunk)
         reach = length[part] - SEEN_BEYOND
         if not len(reach) or reach.max() <= 0:
             continue
         distance = torch.arange(0.0, float(reach.max()), SEEN_RAY_STEP, device=points.device)  # (S,)
-        before = distance[None] < reach[:, None]  # (n, S)
+        before = distance[None] < reach[:, None]  # (n, S): a prefix of each ray's samples
         samples = origin + unit[part, None] * distance[None, :, None]  # (n, S, 3)
-        index = torch.floor((samples[before] - low) / VOXEL_SIZE).long()
+        index = torch.floor((samples[before] - low) / VOXEL_SIZE).long()  # a ray's samples stay in a row, in order
+        ray_of = torch.arange(len(reach), device=points.device)[:, None].expand_as(before)[before]
         inside = ((index >= 0) & (index < high)).all(dim=1)
-        index, scene = index[inside], scenes[part, None].expand_as(before)[before][inside]
-        seen[((scene * grid[2] + index[:, 2]) * grid[0] + index[:, 0]) * grid[1] + index[:, 1]] = True
-    seen = seen.view(size)
-    seen[voxel_returns(batch, grid) > 0] = False
-    return seen
+        flat = ((scenes[part][ray_of] * grid[2] + index[:, 2]) * grid[0] + index[:, 0]) * grid[1] + index[:, 1]
+        # A ray is in a voxel for one run of its samples (they run away from the LiDAR): count the run once.
+        first = torch.ones_like(inside)
+        first[1:] = (flat[1:] != flat[:-1]) | (ray_of[1:] != ray_of[:-1])
+        passes.append(flat[first & inside])
+    passed = torch.cat(passes) if passes else torch.zeros(0, dtype=torch.long, device=points.device)
+    rays = torch.bincount(passed, minlength=math.prod(size))
+    returned = voxel_returns(batch, grid) > 0
+    seen = (rays.view(size) >= SEEN_MIN_RAYS) & ~returned
+    near = nn.functional.max_pool2d(returned.float(), 3, stride=1, padding=1) > 0  # each height a channel
+    clear = seen & ~near
+    clear[:, : GROUND_LAYER + 1] = False
+    return seen.to(torch.uint8) + clear.to(torch.uint8)

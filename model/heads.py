@@ -30,7 +30,7 @@ from drivepi.clients.wire import (
 
 from . import losses
 from .config import DrivePIConfig
-from .encoder import LIDAR_ORIGIN
+from .encoder import LIDAR_ORIGIN, SEEN_CLEAR
 from .preprocess import EGO_FEATURES, NO_COMMAND
 
 # The ego car (nuScenes' Renault Zoe, x from the rear axle) up to its roof LiDAR. Occupancy describes the
@@ -72,7 +72,7 @@ class HeadInputs:
     motion: torch.Tensor | None = None  # [B, C_b, X·s, Y·s], at the occupancy grid's resolution
     returns: torch.Tensor | None = None  # [B, C_b, X·s, Y·s]
     agents: torch.Tensor | None = None  # [B, K, 11] the object head's decoded agents, once asked (DrivePI.agents)
-    seen: torch.Tensor | None = None  # bool [B, Z, X, Y] the voxels the LiDAR saw through (encoder.seen_through)
+    seen: torch.Tensor | None = None  # uint8 [B, Z, X, Y] how the LiDAR saw through each voxel (encoder.seen_through)
 
     @property
     def voxel_features(self) -> torch.Tensor:
@@ -679,7 +679,7 @@ def _in_grid(cells: torch.Tensor, grid: tuple[int, ...]) -> torch.Tensor:
 def fill_behind(labels: torch.Tensor, flow: torch.Tensor, drawn: torch.Tensor, depth: int,
                 seen: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``labels`` [B, X, Y, Z] and ``flow`` [B, X, Y, Z, 2] with every voxel still free, outside the ego's clearance
-    and not ``seen`` through by the LiDAR (bool [B, Z, X, Y], ``encoder.seen_through``), that lies 1 … ``depth``
+    and not ``seen`` through by the LiDAR (nonzero in [B, Z, X, Y], ``encoder.seen_through``), that lies 1 … ``depth``
     voxels behind a voxel ``drawn`` [B, X, Y, Z] (the occupancy head's labels) of a ``BEHIND_CLASSES`` class
     (:func:`cells_behind`, at the same height) given that voxel's class and flow: a solid's far side. Where several
     voxels reach one, the nearest step wins, then the lowest voxel index. Equal to :func:`behind_sources` voxel by
@@ -702,11 +702,19 @@ def fill_behind(labels: torch.Tensor, flow: torch.Tensor, drawn: torch.Tensor, d
         voxels, source = _unflat(reached, grid), _unflat(best[reached] % size, grid)
         fill = (labels[scene][tuple(voxels.T)] == FREE_LABEL) & ~in_ego_clearance(voxels, grid)
         if seen is not None:
-            fill &= ~seen[scene, voxels[:, 2], voxels[:, 0], voxels[:, 1]]
+            fill &= seen[scene, voxels[:, 2], voxels[:, 0], voxels[:, 1]] == 0
         voxels, source = voxels[fill], source[fill]
         labels[scene][tuple(voxels.T)] = drawn[scene][tuple(source.T)]
         flow[scene][tuple(voxels.T)] = flow[scene][tuple(source.T)]
     return labels, flow
+
+
+def carve_seen(labels: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+    """``labels`` [B, X, Y, Z] free wherever ``seen`` [B, Z, X, Y] (``encoder.seen_through``) says the newest
+    sweep saw clear through (``SEEN_CLEAR``). On tuning scenes a fifth of the voxels drawn occupied there were
+    occupied in truth (docs/training.md): the head blurs surfaces forward along the rays, which RayIoU, the depth a
+    ray first meets, reads."""
+    return labels.masked_fill((seen == SEEN_CLEAR).permute(0, 2, 3, 1), FREE_LABEL)
 
 
 def behind_sources(voxels: torch.Tensor, depth: int, grid: tuple[int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -324,3 +324,30 @@ def test_voxels_filled_behind_read_the_same_at_a_few_voxels_as_in_the_whole_map(
     index = tuple(voxels.T)
     assert torch.equal(readout.label.to(torch.uint8), labels[index])
     assert torch.allclose(readout.flow, flow[index], atol=1e-5)
+
+
+def test_voxels_carved_where_the_lidar_saw_clear_through_read_free_at_a_few_voxels_as_in_the_whole_map(scenes):
+    """With carve_seen_through, what the heads draw where the newest sweep saw clear through is free in the map, and
+    the answers' voxels (read_voxels) say so too: at carved voxels, next to them and anywhere."""
+    from drivepi.model.checkpoint import load_model
+    from drivepi.model.encoder import SEEN_CLEAR
+    from drivepi.model.preprocess import preprocess
+
+    model = load_model(DEFAULT_DIR, carve_seen_through=True).eval()
+    prefix = model.encode(preprocess(scenes[:2], model.config))
+    uncarved = load_model(DEFAULT_DIR, carve_seen_through=False).eval().dense_heads(prefix)[0]
+    labels, flow = model.dense_heads(prefix)
+    changed = torch.argwhere(labels != uncarved)
+    assert len(changed) > 100 and (labels[tuple(changed.T)] == FREE_LABEL).all()  # occupied voxels made free
+    assert (prefix.seen.permute(0, 2, 3, 1)[tuple(changed.T)] == SEEN_CLEAR).all()  # only where seen clear through
+    generator = torch.Generator().manual_seed(0)
+    picked = changed[torch.randperm(len(changed), generator=generator)[:200]]
+    beside = picked.clone()
+    beside[:, 1:3] = (beside[:, 1:3] + torch.randint(-2, 3, (len(beside), 2), generator=generator)).clamp(0, 199)
+    anywhere = torch.cat([torch.tensor([[0, 1] * (len(VOXELS) // 2)]).T, torch.tensor(VOXELS)], dim=1)
+    voxels = torch.cat([picked, beside, anywhere])
+    readout = model.read_voxels(model.head_inputs(prefix), voxels[:, 0], voxels[:, 1:])
+    index = tuple(voxels.T)
+    assert torch.equal(readout.label.to(torch.uint8), labels[index])
+    assert torch.allclose(readout.flow, flow[index], atol=1e-5)
+    assert (readout.probs.argmax(dim=1) == readout.label).all()

@@ -154,23 +154,48 @@ def test_the_voxels_behind_a_drawn_agent_or_cone_take_its_class_and_flow():
     assert fill_behind(labels, flow, drawn, 2, seen)[0][0, 100, 131:134, 2].tolist() == [cone, FREE_LABEL, FREE_LABEL]
 
 
-def test_the_voxels_a_ray_passed_through_are_seen_through_and_its_returns_voxel_is_not():
+def test_the_voxels_two_rays_passed_through_are_seen_through_and_clear_away_from_returns_and_the_road():
     from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
-    from drivepi.model.encoder import LIDAR_ORIGIN, SEEN_BEYOND, seen_through
+    from drivepi.model.encoder import (
+        GROUND_LAYER,
+        LIDAR_ORIGIN,
+        SEEN_BEYOND,
+        SEEN_CLEAR,
+        SEEN_THROUGH,
+        seen_through,
+    )
     from drivepi.model.world.config import LidarConfig
 
     def index(x: float, axis: int) -> int:
         return int((x - RANGE_MIN[axis]) // VOXEL_SIZE)
 
-    ahead = [LIDAR_ORIGIN[0] + 10.0, 0.1, LIDAR_ORIGIN[2]]  # one return 10 m straight ahead, at the LiDAR's height
-    behind = [LIDAR_ORIGIN[0] - 10.0, 0.1, LIDAR_ORIGIN[2]]  # an older sweep's: its ray is not the newest sweep's
-    points = np.array([[*ahead, 10.0, 0.0], [*behind, 10.0, 0.1]], dtype=np.float32)
+    x0, z0 = LIDAR_ORIGIN[0], LIDAR_ORIGIN[2]
+    ahead = [[x0 + 10.0, 0.1, z0], [x0 + 10.0, 0.15, z0]]  # two returns 10 m ahead at the LiDAR's height, one voxel
+    beside = [x0 + 5.0, 0.5, z0]  # a surface next to their path, 5 m on: the path's voxels beside it are not clear
+    alone = [x0, -10.0, z0]  # one ray to the right: too little evidence
+    road = [[x0 + 20.0, -5.0, 0.0], [x0 + 20.0, -5.05, 0.0]]  # two rays down to the road
+    behind = [x0 - 10.0, 0.1, z0]  # an older sweep's: its ray is not the newest sweep's
+    newest = [*ahead, beside, alone, *road]
+    points = np.array([[*p, 10.0, 0.0] for p in newest] + [[*behind, 10.0, 0.1]], dtype=np.float32)
     seen = seen_through(preprocess([Scene(lidar_points=points)], DrivePIConfig(use_cameras=False)), GRID_SHAPE)[0]
     assert LIDAR_ORIGIN == LidarConfig().origin
-    row = seen[index(ahead[2], 2), :, index(ahead[1], 1)]  # the ray's height level and column, along x
-    assert row[index(LIDAR_ORIGIN[0] + 0.5, 0) : index(ahead[0] - SEEN_BEYOND - 0.5, 0)].all()  # on the way
-    assert not row[index(ahead[0] - SEEN_BEYOND + VOXEL_SIZE, 0) :].any()  # short of the return, its voxel, beyond
-    assert not row[: index(LIDAR_ORIGIN[0], 0)].any() and int(seen.sum()) == int(row.sum())  # and nothing else
+    row = seen[index(z0, 2), :, index(0.1, 1)]  # the two rays' height level and column, along x
+    way = row[index(x0 + 0.5, 0) : index(x0 + 10.0 - SEEN_BEYOND - 0.5, 0)]
+    near = index(beside[0], 0) - index(x0 + 0.5, 0)  # the voxel of the path beside the surface
+    assert (way[near - 1 : near + 2] == SEEN_THROUGH).all()  # seen through, next to a return
+    assert (way[: near - 1] == SEEN_CLEAR).all() and (way[near + 2 :] == SEEN_CLEAR).all()
+    assert not row[index(x0 + 10.0 - SEEN_BEYOND + VOXEL_SIZE, 0) :].any()  # short of the return, its voxel, beyond
+    assert not row[: index(x0, 0)].any()
+    assert not (seen[: GROUND_LAYER + 1] == SEEN_CLEAR).any() and (seen[GROUND_LAYER] == SEEN_THROUGH).any()
+    assert not seen[:, :, index(-9.0, 1)].any()  # the lone ray's column, 9 m to the right
+    # And nothing off the two-ray bundles: every voxel seen through holds a point of one of their rays.
+    z, x, y = torch.nonzero(seen).T
+    centres = torch.tensor(RANGE_MIN) + VOXEL_SIZE * (torch.stack([x, y, z], dim=1) + 0.5)
+    origin = torch.tensor(LIDAR_ORIGIN)
+    ends = torch.tensor([ahead[0], road[0]])
+    along = ((centres[:, None] - origin) * (ends - origin)).sum(-1) / ((ends - origin) ** 2).sum(-1)
+    nearest = origin + along.clamp(0, 1)[..., None] * (ends - origin)
+    assert ((centres[:, None] - nearest).abs().max(dim=-1).values.min(dim=1).values <= VOXEL_SIZE / 2 + 0.05).all()
 
 
 def test_forward_output_and_loss_terms(model, scenes):
@@ -194,6 +219,10 @@ def test_forward_output_and_loss_terms(model, scenes):
 
             labels = fill_behind(labels, torch.zeros(*labels.shape, 2), drawn, model.config.fill_behind_depth,
                                  model.seen_image(batch))[0]
+        if model.config.carve_seen_through:  # and carves what the LiDAR saw clear through
+            from drivepi.model.heads import carve_seen
+
+            labels = carve_seen(labels, model.seen_image(batch))
         assert torch.equal(labels, model.dense_heads(encode(model, scenes[:1]))[0])
         targets = DenseTargets(labels.long(), torch.zeros(1, *GRID_SHAPE, 2), torch.zeros(1, 6, 2))
         terms = model(batch, targets=targets).losses
