@@ -45,6 +45,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--heads-batch-size", type=int, default=4, help="the heads stage: cached scenes per step")
     train.add_argument("--heads-parts", default="neck,occupancy,flow",
                        help="the heads stage: what it trains, some of neck, occupancy, flow, objects (the object head)")
+    train.add_argument("--object-targets", default="all", choices=("all", "seen"),
+                       help="the heads stage: the agent boxes the object head learns (seen: those the newest sweep hit)")
     train.add_argument("--plan-scenes", type=int, default=1200, help="the plan stage: scenes in its prefix cache")
     train.add_argument("--plan-batch-size", type=int, default=16, help="the plan stage: cached scenes per step")
     train.add_argument("--checkpoint-every", type=int, default=25, help="steps between checkpoints")
@@ -183,6 +185,7 @@ def run_train(args: argparse.Namespace) -> None:
                              text_batch_size=args.text_batch_size, plan_scenes=args.plan_scenes,
                              plan_batch_size=args.plan_batch_size, heads_scenes=args.heads_scenes,
                              heads_batch_size=args.heads_batch_size, heads_parts=args.heads_parts.split(","),
+                             object_targets=args.object_targets,
                              consistency_weight=args.consistency, data=args.data)
         trainer = Trainer(config)
     except ValueError as error:

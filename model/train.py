@@ -38,7 +38,7 @@ from safetensors.torch import load_file, save_file
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
-from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS
+from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS, RANGE_MIN, VOXEL_SIZE
 
 from . import prompts
 from .checkpoint import DEFAULT_DIR, build_model, load_model
@@ -55,7 +55,7 @@ from .dataset import (
 from .drivepi import DrivePI, DrivePIOutput, PrefixState, TextOutput, row_scenes
 from .grounding import NEARBY_CUE, plan_action
 from .heads import DenseTargets
-from .losses import LM_IGNORE_INDEX, total_loss
+from .losses import LM_IGNORE_INDEX, boxes_hit, total_loss
 from .preprocess import SceneBatch
 from .tokenizer import load_tokenizer
 from .world.dataengine import QAConfig
@@ -68,6 +68,7 @@ STAGE_TASKS = {"encoder": frozenset({"dense"}), "align": frozenset({"caption"}),
 
 
 HEADS_PARTS = ("neck", "occupancy", "flow", "objects")  # what the heads stage can train
+OBJECT_TARGETS = ("all", "seen")  # which agent boxes the object head learns (TrainConfig.object_targets)
 DEFAULT_LR = {"encoder": 2e-3, "align": 1e-3, "finetune": 1e-3, "heads": 1e-3, "plan": 1e-3, "text": 1e-3}
 
 
@@ -97,6 +98,10 @@ class TrainConfig:
     heads_scenes: int = 1200
     heads_batch_size: int = 4
     heads_parts: list[str] = field(default_factory=lambda: ["neck", "occupancy", "flow"])  # what the heads stage trains (HEADS_PARTS)
+    # The agent boxes the object head learns: "all", or "seen", those holding a return of the newest sweep (as
+    # detectors on nuScenes drop the boxes without LiDAR points): no sensor shows the others, and learning them
+    # spreads the heatmap over every place one could hide.
+    object_targets: str = "all"
     # The share of the heads stage's scenes whose motion image keeps its newest bin alone, as a frame of one sweep
     # (nuScenes' keyframe as served) gives it: the flow head learns not to read motion into a missing history.
     single_sweep_share: float = 0.2
@@ -113,6 +118,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not self.heads_parts or set(self.heads_parts) - set(HEADS_PARTS):
             raise ValueError(f"heads_parts: {self.heads_parts} must be some of {', '.join(HEADS_PARTS)}")
+        if self.object_targets not in OBJECT_TARGETS:
+            raise ValueError(f"object_targets: {self.object_targets!r} must be one of {', '.join(OBJECT_TARGETS)}")
         for name, given in (("steps", self.steps), ("lr", self.lr)):
             unknown = set(given) - set(STAGES)
             if unknown:
@@ -714,6 +721,9 @@ class Trainer:
                 labels, flow = zip(*(cache.load_truth(int(index)) for index in picks))
                 boxes = ([[t.to(device) for t in cache.load_boxes(int(index))] for index in picks]
                          if "objects" in config.heads_parts else None)
+                if boxes is not None and config.object_targets == "seen":
+                    hit = [boxes_hit(b, prefix.returns[i], VOXEL_SIZE, RANGE_MIN) for i, (b, _) in enumerate(boxes)]
+                    boxes = [(b[keep], c[keep]) for (b, c), keep in zip(boxes, hit)]
                 yield (prefix, DenseTargets(torch.stack(labels).to(device), torch.stack(flow).to(device), None,
                                             boxes=None if boxes is None else [b for b, _ in boxes],
                                             box_labels=None if boxes is None else [c for _, c in boxes]))

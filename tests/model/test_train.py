@@ -378,6 +378,8 @@ def test_the_heads_stage_trains_the_dense_heads_alone_from_the_stored_truth(pref
     assert torch.equal(before.trajectory, after.trajectory)  # the planner reads F_out, which did not change
     with pytest.raises(ValueError, match="heads_parts"):
         TrainConfig(heads_parts=["lidar"])
+    with pytest.raises(ValueError, match="object_targets"):
+        TrainConfig(object_targets="hidden")
     with pytest.raises(ValueError, match="use_object_head"):
         trainable_parameters(model, "heads", ["objects"])
 
