@@ -7,7 +7,8 @@ In process, tiny preset. Each round streams ``--streams`` answers on cached scen
 ``--uploads`` new scenes are uploaded and their trajectories asked (``--ask question``: a status question
 about each, which joins the running streams on the decode lane), for an engine with the background
 lane (prefill and heads on their own thread) and one without; rounds interleave the engines so load
-from elsewhere hits both alike. Prints median and p99 ITL per engine and condition, and the ratios.
+from elsewhere hits both alike. Prints median and p99 ITL per engine and condition, the ratios, and the median
+time from an upload to its answer.
 """
 
 from __future__ import annotations
@@ -30,10 +31,12 @@ FRESH_QUESTION = STATUS_QUESTION.format(pos=format_position(100, 100, 8))
 
 
 async def gaps(engine: Engine, scene_ids: list[str], tokens: int, uploads: list[tuple[str, object]],
-               ask: str = "trajectory") -> list[float]:
-    """Inter-token gaps (s) of the streams, with the uploads (if any) started as the streams run."""
+               ask: str = "trajectory") -> tuple[list[float], list[float]]:
+    """Inter-token gaps (s) of the streams, with the uploads (if any) started as the streams run, and each
+    upload's time (s) to its answer."""
     params = SamplingParams(max_new_tokens=tokens, ignore_eos=True)
     seen: list[float] = []
+    answered: list[float] = []
 
     async def stream(scene_id: str) -> None:
         last = None
@@ -45,23 +48,25 @@ async def gaps(engine: Engine, scene_ids: list[str], tokens: int, uploads: list[
 
     async def upload(scene_id: str, scene) -> None:
         await asyncio.sleep(0.05)
+        start = time.perf_counter()
         await asyncio.to_thread(engine.add_scene, scene_id, scene)
         if ask == "question":
             await engine.answer(scene_id, FRESH_QUESTION, SamplingParams(max_new_tokens=2))
         else:
             await engine.trajectory(scene_id)
+        answered.append(time.perf_counter() - start)
 
     await asyncio.gather(*(stream(s) for s in scene_ids), *(upload(s, scene) for s, scene in uploads))
-    return seen
+    return seen, answered
 
 
 async def main(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     model = load_default()
     cached = {f"cached-{i}": generate_scene(i)[0] for i in range(args.streams)}
-    fresh = [generate_scene(100 + i)[0] for i in range(args.uploads * args.rounds * 2)]
     engines = {"background lane": Engine(model, EngineConfig()),
                "one worker": Engine(model, EngineConfig(background_lane=False))}
+    fresh = [generate_scene(100 + i)[0] for i in range(args.uploads * args.rounds * len(engines))]
     for engine in engines.values():
         engine.start()
         for scene_id, scene in cached.items():
@@ -72,20 +77,24 @@ async def main(args: argparse.Namespace) -> None:
     uploaded = 0
     for round_index in range(args.rounds):
         for name, engine in engines.items():
-            samples.setdefault((name, "idle"), []).extend(await gaps(engine, list(cached), args.tokens, []))
+            samples.setdefault((name, "idle"), []).extend((await gaps(engine, list(cached), args.tokens, []))[0])
             batch = [(f"fresh-{round_index}-{i}", fresh[uploaded + i]) for i in range(args.uploads)]
             uploaded += args.uploads
-            samples.setdefault((name, "uploads"), []).extend(await gaps(engine, list(cached), args.tokens, batch, args.ask))
+            busy, answered = await gaps(engine, list(cached), args.tokens, batch, args.ask)
+            samples.setdefault((name, "uploads"), []).extend(busy)
+            samples.setdefault((name, "answered"), []).extend(answered)
     for engine in engines.values():
         await engine.drain()
     print(f"tiny preset, {args.streams} streams × {args.tokens} tokens, {args.uploads} uploads + {args.ask}s per "
           f"round, {args.rounds} rounds, {args.threads} torch thread(s)\n")
-    print("| engine | ITL median, idle | p99, idle | median, uploads | p99, uploads | p99 uploads / idle |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print("| engine | ITL median, idle | p99, idle | median, uploads | p99, uploads | p99 uploads / idle "
+          "| upload to answer, median |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for name in engines:
-        idle, busy = (np.array(samples[name, c]) * 1000 for c in ("idle", "uploads"))
+        idle, busy, answered = (np.array(samples[name, c]) * 1000 for c in ("idle", "uploads", "answered"))
         print(f"| {name} | {np.median(idle):.1f} ms | {np.percentile(idle, 99):.1f} ms | {np.median(busy):.1f} ms | "
-              f"{np.percentile(busy, 99):.1f} ms | {np.percentile(busy, 99) / np.percentile(idle, 99):.2f}× |")
+              f"{np.percentile(busy, 99):.1f} ms | {np.percentile(busy, 99) / np.percentile(idle, 99):.2f}× "
+              f"| {np.median(answered):.0f} ms |")
 
 
 if __name__ == "__main__":
