@@ -524,8 +524,10 @@ class DrivePI(PreTrainedModel):
         agents it finds."""
         threshold = self.config.object_threshold
         objects = None if threshold is None else self.objects(prefix)
-        found = [None] * len(labels) if objects is None else objects.float().cpu().numpy()
-        return [describe_scene(labels[i], flow[i], found[i], threshold or 0.0) for i in range(len(labels))]
+        if threshold is None or objects is None:  # the occupancy's connected groups
+            return [describe_scene(labels[i], flow[i]) for i in range(len(labels))]
+        found = objects.float().cpu().numpy()
+        return [describe_scene(labels[i], flow[i], found[i], threshold) for i in range(len(labels))]
 
     def describe_scene(self, prefix: PrefixState) -> SceneAccount:
         """A caption's account of one scene (:meth:`scene_accounts`)."""
