@@ -415,19 +415,6 @@ def centre_targets(boxes: Tensor, labels: Tensor, shape: tuple[int, int, int], o
     return heatmap, torch.cat([labels[:, None], cells], dim=1), code, velocity
 
 
-def boxes_hit(boxes: Tensor, returns: Tensor, voxel_size: float, origin: tuple[float, float, float]) -> Tensor:
-    """bool [M]: which of ``boxes`` [M, ≥7] (x, y, z, length, width, height, yaw) hold a LiDAR return of ``returns``
-    [Z, X, Y] (counts per voxel), a return standing at its voxel's centre, so a box reaches half a voxel further."""
-    z, x, y = torch.nonzero(returns, as_tuple=True)
-    points = boxes.new_tensor(origin) + voxel_size * (torch.stack([x, y, z], dim=1).to(boxes.dtype) + 0.5)  # (R, 3)
-    offset = points[None] - boxes[:, None, :3]  # (M, R, 3)
-    cos, sin = boxes[:, 6:7].cos(), boxes[:, 6:7].sin()
-    along, across = offset[..., 0] * cos + offset[..., 1] * sin, -offset[..., 0] * sin + offset[..., 1] * cos
-    reach = boxes[:, None, 3:6] / 2 + voxel_size / 2
-    inside = (along.abs() <= reach[..., 0]) & (across.abs() <= reach[..., 1]) & (offset[..., 2].abs() <= reach[..., 2])
-    return inside.any(dim=1)
-
-
 def centre_focal_loss(logits: Tensor, heatmap: Tensor, alpha: float = 2.0, beta: float = 4.0) -> Tensor:
     """CenterNet's penalty-reduced focal loss of heatmap ``logits`` against Gaussian ``heatmap`` targets (same
     shape), summed and divided by the number of peaks (at least 1)."""

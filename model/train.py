@@ -38,7 +38,7 @@ from safetensors.torch import load_file, save_file
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
-from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS, RANGE_MIN, VOXEL_SIZE
+from drivepi.clients.wire import FREE_LABEL, NUM_WAYPOINTS, VOXEL_SIZE
 
 from . import prompts
 from .checkpoint import DEFAULT_DIR, build_model, load_model
@@ -54,8 +54,9 @@ from .dataset import (
 )
 from .drivepi import DrivePI, DrivePIOutput, PrefixState, TextOutput, row_scenes
 from .grounding import NEARBY_CUE, plan_action
-from .heads import DenseTargets
-from .losses import LM_IGNORE_INDEX, boxes_hit, total_loss
+from .heads import DenseTargets, voxel_centres
+from .losses import LM_IGNORE_INDEX, total_loss
+from .metrics.objects import in_boxes
 from .preprocess import SceneBatch
 from .tokenizer import load_tokenizer
 from .world.dataengine import QAConfig
@@ -391,6 +392,16 @@ class PrefixCache:
                            t.get("seen"))
 
 
+def boxes_hit(boxes: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
+    """bool [M] on ``boxes``' device: which agent boxes [M, ≥7] (x, y, z, length, width, height, yaw) hold a return
+    of ``returns`` [Z, X, Y] (the newest sweep's, per voxel), a return standing at its voxel's centre, so a box
+    reaches half a voxel further."""
+    z, x, y = torch.nonzero(returns.cpu(), as_tuple=True)
+    centres = voxel_centres(torch.stack([x, y, z], dim=1)).numpy()
+    hit = in_boxes(centres, boxes[:, :7].cpu().double().numpy(), margin=VOXEL_SIZE / 2).any(axis=1)
+    return torch.from_numpy(hit).to(boxes.device)
+
+
 def without_history(motion: torch.Tensor, scenes: np.ndarray) -> torch.Tensor:
     """Motion images [B, T, X, Y] with every bin but the newest emptied in ``scenes`` (bool [B])."""
     motion = motion.clone()
@@ -722,7 +733,7 @@ class Trainer:
                 boxes = ([[t.to(device) for t in cache.load_boxes(int(index))] for index in picks]
                          if "objects" in config.heads_parts else None)
                 if boxes is not None and config.object_targets == "seen":
-                    hit = [boxes_hit(b, prefix.returns[i], VOXEL_SIZE, RANGE_MIN) for i, (b, _) in enumerate(boxes)]
+                    hit = [boxes_hit(b, prefix.returns[i]) for i, (b, _) in enumerate(boxes)]
                     boxes = [(b[keep], c[keep]) for (b, c), keep in zip(boxes, hit)]
                 yield (prefix, DenseTargets(torch.stack(labels).to(device), torch.stack(flow).to(device), None,
                                             boxes=None if boxes is None else [b for b, _ in boxes],

@@ -317,21 +317,6 @@ def test_centre_targets_peak_at_each_agent_and_its_offset_inside_the_cell() -> N
     assert heatmap[1:7].sum() == 0
 
 
-def test_boxes_hit_are_those_holding_a_return_within_half_a_voxel() -> None:
-    from drivepi.model.losses import boxes_hit
-
-    returns = torch.zeros(16, 200, 200, dtype=torch.uint8)
-    returns[5, 105, 100] = 3  # one voxel with returns, centred at (2.2, 0.2, 1.2) m
-    boxes = torch.tensor([[2.0, 0.0, 1.0, 4.5, 1.9, 1.7, 0.0],  # holds it
-                          [4.35, 0.2, 1.2, 4.0, 1.0, 1.0, 0.0],  # its rear face 0.15 m on: half a voxel reaches it
-                          [4.5, 0.2, 1.2, 4.0, 1.0, 1.0, 0.0],  # 0.3 m on: beyond half a voxel
-                          [2.2, 3.0, 1.2, 4.0, 1.0, 1.0, 0.0],  # beside it, 2.5 m across
-                          [2.2, 2.2, 1.2, 4.0, 1.0, 1.0, math.pi / 2],  # turned across its line: 2 m long in y, reaches it
-                          [2.2, 0.2, 4.0, 4.0, 1.0, 1.0, 0.0]])  # above it
-    assert boxes_hit(boxes, returns, 0.4, (-40.0, -40.0, -1.0)).tolist() == [True, True, False, False, True, False]
-    assert not boxes_hit(boxes, torch.zeros_like(returns), 0.4, (-40.0, -40.0, -1.0)).any()
-
-
 def test_centre_focal_loss_rewards_the_true_peaks_and_stays_finite() -> None:
     from drivepi.model.losses import centre_focal_loss
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -382,6 +383,21 @@ def test_the_heads_stage_trains_the_dense_heads_alone_from_the_stored_truth(pref
         TrainConfig(object_targets="hidden")
     with pytest.raises(ValueError, match="use_object_head"):
         trainable_parameters(model, "heads", ["objects"])
+
+
+def test_boxes_hit_are_those_holding_a_return_within_half_a_voxel() -> None:
+    from drivepi.model.train import boxes_hit
+
+    returns = torch.zeros(16, 200, 200, dtype=torch.uint8)
+    returns[5, 105, 100] = 3  # one voxel with returns, centred at (2.2, 0.2, 1.2) m
+    boxes = torch.tensor([[2.0, 0.0, 1.0, 4.5, 1.9, 1.7, 0.0],  # holds it
+                          [4.35, 0.2, 1.2, 4.0, 1.0, 1.0, 0.0],  # its rear face 0.15 m on: half a voxel reaches it
+                          [4.5, 0.2, 1.2, 4.0, 1.0, 1.0, 0.0],  # 0.3 m on: beyond half a voxel
+                          [2.2, 3.0, 1.2, 4.0, 1.0, 1.0, 0.0],  # beside it, 2.5 m across
+                          [2.2, 2.2, 1.2, 4.0, 1.0, 1.0, math.pi / 2],  # turned across its line: 2 m long in y, reaches it
+                          [2.2, 0.2, 4.0, 4.0, 1.0, 1.0, 0.0]])  # above it
+    assert boxes_hit(boxes, returns).tolist() == [True, True, False, False, True, False]
+    assert not boxes_hit(boxes, torch.zeros_like(returns)).any()
 
 
 def test_the_heads_stage_trains_an_object_head_on_the_stored_boxes_alone(prefix_cache, small_checkpoint):
