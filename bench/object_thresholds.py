@@ -3,9 +3,8 @@
     .venv/bin/python bench/object_thresholds.py --model runs/obj1/checkpoint --scenes 24 --seed 2000
 
 For each agent fill threshold (``config.agent_fill_threshold``; "none" leaves the occupancy as the occupancy
-head draws it; either way then filled behind with the model's ``fill_behind_depth`` and carved with its
-``carve_seen_through``) it prints status and class
-accuracy at the data engine's asked voxels, as the answers read them, with RayIoU, mAVE and mIoU of the
+head draws it; either way then filled behind and carved as the model's config says: ``DrivePI.completed_maps``,
+the route's own chain) it prints status and class accuracy at the data engine's asked voxels, as the answers read them, with RayIoU, mAVE and mIoU of the
 completed map (its filled voxels moving with their boxes). For each caption threshold
 (``config.object_threshold``: the score an agent needs to be named) it prints the caption facts about agents (the objects named and the per-class
 counts, ``metrics.qa.caption_facts``) against the occupancy's connected groups, and the object head's recall
@@ -24,9 +23,7 @@ import torch
 from drivepi.clients.wire import FREE_LABEL
 from drivepi.model import prompts
 from drivepi.model.checkpoint import load_model
-from drivepi.model.drivepi import agents_only
 from drivepi.model.evaluate import CAPTION_TRUTH_RADIUS, EvalConfig, held_out_scenes
-from drivepi.model.heads import carve_seen, complete_agents, fill_agent_flow, fill_behind
 from drivepi.model.metrics.objects import OBJECT_COUNTS, object_matches, object_percentages
 from drivepi.model.metrics.qa import caption_facts
 from drivepi.model.metrics.ray import RayIoUAccumulator
@@ -75,13 +72,8 @@ def main() -> None:
                        if r["task"] in ("status", "class")]
             everyone = describe(truth, radius=CAPTION_TRUTH_RADIUS, max_objects=len(truth.boxes))
             for fill in FILL_THRESHOLDS:
-                labels = drawn if fill is None else complete_agents(drawn, agents, fill)
-                moving = flow_all if fill is None else fill_agent_flow(flow_all, drawn, labels, agents, fill)
-                if model.config.fill_behind_depth:  # what the route's map then does too (DrivePI.dense_heads)
-                    labels, moving = fill_behind(labels, moving, drawn, model.config.fill_behind_depth, inputs.seen)
-                if model.config.carve_seen_through:
-                    labels = carve_seen(labels, inputs.seen)
-                grid, flow = labels[0].numpy(), agents_only(moving, labels)[0].numpy()
+                labels, moving = model.completed_maps(inputs, drawn, flow_all, fill)  # the route's, at this threshold
+                grid, flow = labels[0].numpy(), moving[0].numpy()
                 rays[fill].update(grid, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
                 voxels[fill].update(grid, truth.labels)
                 for record in records:

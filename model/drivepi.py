@@ -377,11 +377,12 @@ class DrivePI(PreTrainedModel):
         batch = batch.to(self.device)
         cache = DynamicCache(config=self.config.text_config)
         _, vision, bev = self._prefix(batch, cache)
+        images = self.lidar_images(batch)
         return PrefixState(
             keys=[layer.keys for layer in cache.layers], values=[layer.values for layer in cache.layers],
             vision_hidden=vision, ego=batch.ego, ego_mask=batch.ego_mask, command=batch.command,
-            bev=bev if self.bev_decoder.skip is not None else None, **self.lidar_images(batch),
-            seen=self.seen_image(batch),
+            bev=bev if self.bev_decoder.skip is not None else None, **images,
+            seen=self.seen_image(batch, images["returns"]),
         )
 
     def lidar_images(self, batch: SceneBatch) -> dict[str, torch.Tensor | None]:
@@ -392,12 +393,13 @@ class DrivePI(PreTrainedModel):
                 if config.motion_time_bins else None,
                 "returns": voxel_returns(batch, grid) if config.use_voxel_returns else None}
 
-    def seen_image(self, batch: SceneBatch) -> torch.Tensor | None:
-        """How the LiDAR saw through each voxel (``encoder.seen_through``), which the fill behind leaves free and
-        the carve empties; None without ``fill_behind_depth`` or ``carve_seen_through``. Only the answers read it
-        (:meth:`read_voxels`, :meth:`dense_heads`)."""
+    def seen_image(self, batch: SceneBatch, returns: torch.Tensor | None = None) -> torch.Tensor | None:
+        """How the LiDAR saw through each voxel (``encoder.seen_through``, from the batch's voxel ``returns``
+        when :meth:`lidar_images` made them), which the fill behind leaves free and the carve empties; None
+        without ``fill_behind_depth`` or ``carve_seen_through``. Only the answers read it (:meth:`read_voxels`,
+        :meth:`dense_heads`)."""
         wanted = self.config.fill_behind_depth or self.config.carve_seen_through
-        return seen_through(batch, tuple(self.config.occupancy_grid)) if wanted else None
+        return seen_through(batch, tuple(self.config.occupancy_grid), returns) if wanted else None
 
     def lidar_maps(self, images: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor | None]:
         """The heads' LiDAR branch maps of ``images`` (by field), as :class:`HeadInputs` carries them."""
@@ -433,9 +435,15 @@ class DrivePI(PreTrainedModel):
     def dense_heads(self, prefix: PrefixState) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy labels [B, X, Y, Z] and flow [B, X, Y, Z, 2] from cached vision hidden states."""
         inputs = self.head_inputs(prefix)
-        drawn, flow = self.drawn_maps(inputs)
+        return self.completed_maps(inputs, *self.drawn_maps(inputs), self.config.agent_fill_threshold)
+
+    def completed_maps(self, inputs: HeadInputs, drawn: torch.Tensor, flow: torch.Tensor,
+                       threshold: float | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The route's labels and flow from the heads' ``drawn`` labels and ``flow`` (:meth:`drawn_maps`): agent
+        boxes scoring ``threshold`` or more completed (None: none), then the fill behind and the carve as the
+        config says, and flow kept on agents alone. ``threshold`` is the config's for the route; a tuning bench
+        tries others."""
         labels = drawn
-        threshold = self.config.agent_fill_threshold
         if threshold is not None and "objects" in self.heads:
             agents = self.agents(inputs, drawn, flow)
             labels = complete_agents(drawn, agents, threshold)
@@ -550,18 +558,19 @@ class DrivePI(PreTrainedModel):
             label = torch.where(fill, found, label)
             flow = torch.where(fill[:, None], box[:, 9:11].to(flow.dtype), flow)  # as fill_agent_flow
             probs = torch.where(fill[:, None], nn.functional.one_hot(found, probs.shape[1]).to(probs), probs)
+        seen = None if inputs.seen is None else inputs.seen[scenes, voxels[:, 2], voxels[:, 0], voxels[:, 1]]
         if self.config.fill_behind_depth:  # as dense_heads goes on (fill_behind)
             open_ = (label == FREE_LABEL) & ~clear
-            if inputs.seen is not None:  # what the LiDAR saw through stays free
-                open_ &= inputs.seen[scenes, voxels[:, 2], voxels[:, 0], voxels[:, 1]] == 0
+            if seen is not None:  # what the LiDAR saw through stays free
+                open_ &= seen == 0
             open_rows = torch.nonzero(open_)[:, 0]
             source_label, source_flow = self._behind_at(inputs, scenes[open_rows], voxels[open_rows])
             fill = source_label >= 0
             rows, found = open_rows[fill], source_label[fill]
             label[rows], flow[rows] = found, source_flow[fill]
             probs[rows] = nn.functional.one_hot(found, probs.shape[1]).to(probs)
-        if self.config.carve_seen_through and inputs.seen is not None:  # as dense_heads ends (carve_seen)
-            carved = inputs.seen[scenes, voxels[:, 2], voxels[:, 0], voxels[:, 1]] == SEEN_CLEAR
+        if self.config.carve_seen_through and seen is not None:  # as dense_heads ends (carve_seen)
+            carved = seen == SEEN_CLEAR
             label = label.masked_fill(carved, FREE_LABEL)
             probs[carved] = nn.functional.one_hot(label[carved], probs.shape[1]).to(probs)
         return VoxelReadout(probs, label, agents_only(flow, label))
@@ -808,7 +817,8 @@ class DrivePI(PreTrainedModel):
             prefix, bev, images, seen = scenes, scenes.bev, scenes.lidar_images, scenes.seen
             features = self.bev_decoder(scenes.vision_hidden, bev)
         else:
-            images, seen = self.lidar_images(scenes), self.seen_image(scenes) if groups else None
+            images = self.lidar_images(scenes)
+            seen = self.seen_image(scenes, images["returns"]) if groups else None
             cache = DynamicCache(config=self.config.text_config) if groups else None
             _, vision, bev = self._prefix(scenes, cache)
             features = self.bev_decoder(vision.detach() if detach_dense else vision, bev)

@@ -223,11 +223,13 @@ SEEN_THROUGH = 1  # passed by rays: the fill behind (heads.fill_behind) leaves i
 SEEN_CLEAR = 2  # and away from every return and above the road: what the occupancy head draws there is carved
 
 
-def seen_through(batch: SceneBatch, grid: tuple[int, int, int], chunk: int = 4096) -> torch.Tensor:
+def seen_through(batch: SceneBatch, grid: tuple[int, int, int], returns: torch.Tensor | None = None,
+                 chunk: int = 4096) -> torch.Tensor:
     """uint8 [B, Z, X, Y]: ``SEEN_THROUGH`` at the voxels ``SEEN_MIN_RAYS`` rays of the newest sweep passed
     through (sampled every ``SEEN_RAY_STEP`` from the LiDAR) at least ``SEEN_BEYOND`` short of their return, and
     where no return lands; ``SEEN_CLEAR`` where, besides, no return lands in the 3×3 voxels around it at its
-    height and it lies above the road's layer; 0 elsewhere.
+    height and it lies above the road's layer; 0 elsewhere. ``returns`` is the batch's :func:`voxel_returns`,
+    when already made.
 
     What the LiDAR saw through is free, whatever a completion rule guesses there. Next to a return (a surface)
     a voxel is often partly an object's, which a ray can pass beside, and the road's layer holds the ground a
@@ -262,7 +264,7 @@ def seen_through(batch: SceneBatch, grid: tuple[int, int, int], chunk: int = 409
         passes.append(flat[first & inside])
     passed = torch.cat(passes) if passes else torch.zeros(0, dtype=torch.long, device=points.device)
     rays = torch.bincount(passed, minlength=math.prod(size))
-    returned = voxel_returns(batch, grid) > 0
+    returned = (voxel_returns(batch, grid) if returns is None else returns) > 0
     seen = (rays.view(size) >= SEEN_MIN_RAYS) & ~returned
     near = nn.functional.max_pool2d(returned.float(), 3, stride=1, padding=1) > 0  # each height a channel
     clear = seen & ~near
