@@ -302,6 +302,22 @@ def test_completed_agents_read_the_same_at_a_few_voxels_as_in_the_whole_map(scen
     assert (alone[..., 9:].abs().sum(dim=-1) > 0).any()  # some box moves
 
 
+def _assert_voxels_read_as_the_map(model, prefix, labels: torch.Tensor, flow: torch.Tensor, changed: torch.Tensor):
+    """read_voxels says what the whole map (``labels``, ``flow``) says at 200 of the ``changed`` voxels [N, 4]
+    (scene, i, j, k), at voxels up to 2 cells beside them and at ``VOXELS``; returns the readout."""
+    generator = torch.Generator().manual_seed(0)
+    picked = changed[torch.randperm(len(changed), generator=generator)[:200]]
+    beside = picked.clone()
+    beside[:, 1:3] = (beside[:, 1:3] + torch.randint(-2, 3, (len(beside), 2), generator=generator)).clamp(0, 199)
+    anywhere = torch.cat([torch.tensor([[0, 1] * (len(VOXELS) // 2)]).T, torch.tensor(VOXELS)], dim=1)
+    voxels = torch.cat([picked, beside, anywhere])
+    readout = model.read_voxels(model.head_inputs(prefix), voxels[:, 0], voxels[:, 1:])
+    index = tuple(voxels.T)
+    assert torch.equal(readout.label.to(torch.uint8), labels[index])
+    assert torch.allclose(readout.flow, flow[index], atol=1e-5)
+    return readout
+
+
 def test_voxels_filled_behind_read_the_same_at_a_few_voxels_as_in_the_whole_map(scenes):
     """With fill_behind_depth, the answers' voxels (read_voxels) say what the completed map says: at filled voxels,
     next to them (where a step's rounding decides) and anywhere."""
@@ -314,16 +330,7 @@ def test_voxels_filled_behind_read_the_same_at_a_few_voxels_as_in_the_whole_map(
     labels, flow = model.dense_heads(prefix)
     changed = torch.argwhere(labels != unfilled)
     assert len(changed) > 100 and (unfilled[tuple(changed.T)] == FREE_LABEL).all()
-    generator = torch.Generator().manual_seed(0)
-    picked = changed[torch.randperm(len(changed), generator=generator)[:200]]
-    beside = picked.clone()
-    beside[:, 1:3] = (beside[:, 1:3] + torch.randint(-2, 3, (len(beside), 2), generator=generator)).clamp(0, 199)
-    anywhere = torch.cat([torch.tensor([[0, 1] * (len(VOXELS) // 2)]).T, torch.tensor(VOXELS)], dim=1)
-    voxels = torch.cat([picked, beside, anywhere])
-    readout = model.read_voxels(model.head_inputs(prefix), voxels[:, 0], voxels[:, 1:])
-    index = tuple(voxels.T)
-    assert torch.equal(readout.label.to(torch.uint8), labels[index])
-    assert torch.allclose(readout.flow, flow[index], atol=1e-5)
+    _assert_voxels_read_as_the_map(model, prefix, labels, flow, changed)
 
 
 def test_voxels_carved_where_the_lidar_saw_clear_through_read_free_at_a_few_voxels_as_in_the_whole_map(scenes):
@@ -340,14 +347,5 @@ def test_voxels_carved_where_the_lidar_saw_clear_through_read_free_at_a_few_voxe
     changed = torch.argwhere(labels != uncarved)
     assert len(changed) > 100 and (labels[tuple(changed.T)] == FREE_LABEL).all()  # occupied voxels made free
     assert (prefix.seen.permute(0, 2, 3, 1)[tuple(changed.T)] == SEEN_CLEAR).all()  # only where seen clear through
-    generator = torch.Generator().manual_seed(0)
-    picked = changed[torch.randperm(len(changed), generator=generator)[:200]]
-    beside = picked.clone()
-    beside[:, 1:3] = (beside[:, 1:3] + torch.randint(-2, 3, (len(beside), 2), generator=generator)).clamp(0, 199)
-    anywhere = torch.cat([torch.tensor([[0, 1] * (len(VOXELS) // 2)]).T, torch.tensor(VOXELS)], dim=1)
-    voxels = torch.cat([picked, beside, anywhere])
-    readout = model.read_voxels(model.head_inputs(prefix), voxels[:, 0], voxels[:, 1:])
-    index = tuple(voxels.T)
-    assert torch.equal(readout.label.to(torch.uint8), labels[index])
-    assert torch.allclose(readout.flow, flow[index], atol=1e-5)
+    readout = _assert_voxels_read_as_the_map(model, prefix, labels, flow, changed)
     assert (readout.probs.argmax(dim=1) == readout.label).all()
