@@ -147,6 +147,10 @@ class DrivePIConfig(PreTrainedConfig):
     # What the occupancy head (and the completions above) draw where the newest sweep saw clear through, away from
     # every return and above the road (encoder.SEEN_CLEAR), is free (heads.carve_seen).
     carve_seen_through: bool = False
+    # The pedestrians' boxes move as their returns do across the sweeps (heads.agent_tracks), where the returns
+    # show a walk; then every agent voxel such a box holds moves with it (heads.fill_agent_flow). Needs
+    # motion_time_bins (the motion image) and an object head.
+    track_agents: bool = False
     action_hidden: int = 256
     diffusion_train_steps: int = 1000
     diffusion_truncate_step: int = 50
@@ -169,6 +173,9 @@ class DrivePIConfig(PreTrainedConfig):
             raise ValueError("use_feature_grounding adds to the position grounding: turn use_position_grounding on")
         if self.occupancy_grid[0] % self.bev_size:
             raise ValueError(f"occupancy grid {self.occupancy_grid} must be a multiple of bev_size {self.bev_size}")
+        if self.track_agents and not (self.motion_time_bins and self.use_object_head):
+            raise ValueError("track_agents tracks the object head's boxes in the motion image: turn use_object_head on "
+                             "and give motion_time_bins, or turn track_agents off")
 
     @property
     def num_vision_tokens(self) -> int:

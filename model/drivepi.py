@@ -75,7 +75,9 @@ from .heads import (
     complete_agents,
     fill_agent_flow,
     fill_behind,
+    held_by_tracked,
     in_ego_clearance,
+    track_velocities,
     voxel_centres,
 )
 from .layout import PromptLayout
@@ -427,7 +429,8 @@ class DrivePI(PreTrainedModel):
         features = self.bev_decoder(prefix.vision_hidden, prefix.bev)
         dense = None if self.dense_neck is None else self.dense_neck(features, prefix.bev)
         return HeadInputs(features, prefix.ego, prefix.ego_mask, prefix.command, dense,
-                          **self.lidar_maps(prefix.lidar_images), seen=prefix.seen)
+                          **self.lidar_maps(prefix.lidar_images), seen=prefix.seen,
+                          motion_counts=prefix.motion if self.config.track_agents else None)
 
     # ------------------------------------------------------------------------------------------ heads
 
@@ -447,7 +450,7 @@ class DrivePI(PreTrainedModel):
         if threshold is not None and "objects" in self.heads:
             agents = self.agents(inputs, drawn, flow)
             labels = complete_agents(drawn, agents, threshold)
-            flow = fill_agent_flow(flow, drawn, labels, agents, threshold)
+            flow = fill_agent_flow(flow, drawn, labels, agents, threshold, tracked=self.config.track_agents)
         if self.config.fill_behind_depth:
             labels, flow = fill_behind(labels, flow, drawn, self.config.fill_behind_depth, inputs.seen)
         if self.config.carve_seen_through and inputs.seen is not None:
@@ -486,20 +489,23 @@ class DrivePI(PreTrainedModel):
         (a scene's kept inputs then answer every question with them); None without an object head. Their velocity
         is the head's own with ``config.object_velocity``, else the box's as the occupancy and flow heads draw it
         (``heads.agent_velocities``, from ``drawn`` labels and ``flow``, the dense heads' maps of ``inputs``
-        when the caller has them, else computed here)."""
+        when the caller has them, else computed here); with ``config.track_agents``, a pedestrian's whose returns
+        show a walk is its track's (``heads.track_velocities``)."""
         if "objects" not in self.heads:
             return None
         if inputs.agents is None:
             head = self.heads["objects"]
+            # Only the boxes that fill voxels or are named need a velocity: the weakest threshold that uses them.
+            used = [t for t in (self.config.agent_fill_threshold, self.config.object_threshold) if t is not None]
+            threshold = min(used, default=math.inf)
             with torch.no_grad():
                 found = head.decode(head(inputs), inputs)
                 if not self.config.object_velocity:
-                    # Only the boxes that fill voxels or are named need one: the weakest threshold that uses them.
-                    used = [t for t in (self.config.agent_fill_threshold, self.config.object_threshold) if t is not None]
-                    threshold = min(used, default=math.inf)
                     velocities = (self._box_velocities(inputs, found, threshold) if drawn is None or flow is None
                                   else agent_velocities(drawn, flow, found, threshold))
                     found = torch.cat([found, velocities], dim=-1)
+                if inputs.motion_counts is not None:  # config.track_agents
+                    found = track_velocities(found, inputs.motion_counts, threshold, self.config.max_time_lag)
             inputs.agents = found
         return inputs.agents
 
@@ -557,6 +563,7 @@ class DrivePI(PreTrainedModel):
             found = box[:, 2].long()
             label = torch.where(fill, found, label)
             flow = torch.where(fill[:, None], box[:, 9:11].to(flow.dtype), flow)  # as fill_agent_flow
+            flow = self._tracked_flow(inputs, scenes, voxels, label, flow)
             probs = torch.where(fill[:, None], nn.functional.one_hot(found, probs.shape[1]).to(probs), probs)
         seen = None if inputs.seen is None else inputs.seen[scenes, voxels[:, 2], voxels[:, 0], voxels[:, 1]]
         if self.config.fill_behind_depth:  # as dense_heads goes on (fill_behind)
@@ -607,7 +614,21 @@ class DrivePI(PreTrainedModel):
         index[valid] = torch.arange(len(cells), device=voxels.device)
         best = index[torch.arange(len(voxels), device=voxels.device), ranked.argmin(dim=1)]
         found = ranked.min(dim=1).values < never
-        return torch.where(found, drawn[best], none), torch.where(found[:, None], flow[best], no_flow)
+        flow = self._tracked_flow(inputs, scenes, cells[best], drawn[best], flow[best])  # the source's, as the map's
+        return torch.where(found, drawn[best], none), torch.where(found[:, None], flow, no_flow)
+
+    def _tracked_flow(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor, label: torch.Tensor,
+                      flow: torch.Tensor) -> torch.Tensor:
+        """``flow`` [N, 2] at ``voxels`` [N, 3] of labels ``label`` [N] with each agent voxel a tracked box holds
+        moving at the box's velocity, as :func:`heads.fill_agent_flow` draws it with ``config.track_agents``."""
+        threshold = self.config.agent_fill_threshold
+        if not self.config.track_agents or threshold is None or "objects" not in self.heads or not len(voxels):
+            return flow
+        agents = self.agents(inputs)[scenes]
+        index = agent_index_at(voxel_centres(voxels), agents, threshold)
+        moves = (label < len(MOVABLE_CLASSES)) & held_by_tracked(agents, index)
+        box = agents[torch.arange(len(voxels), device=voxels.device), index.clamp(min=0), 9:11]
+        return torch.where(moves[:, None], box.to(flow.dtype), flow)
 
     # ------------------------------------------------------------------------------------------ text
 

@@ -73,6 +73,7 @@ class HeadInputs:
     returns: torch.Tensor | None = None  # [B, C_b, X·s, Y·s]
     agents: torch.Tensor | None = None  # [B, K, 11] the object head's decoded agents, once asked (DrivePI.agents)
     seen: torch.Tensor | None = None  # uint8 [B, Z, X, Y] how the LiDAR saw through each voxel (encoder.seen_through)
+    motion_counts: torch.Tensor | None = None  # uint8 [B, T, X, Y] the motion image itself, which agent tracks read
 
     @property
     def voxel_features(self) -> torch.Tensor:
@@ -626,6 +627,66 @@ def box_medians(voxels: torch.Tensor, flow: torch.Tensor, agents: torch.Tensor, 
     return medians
 
 
+# What agent_tracks measures: pedestrians, whose walk of ~0.5 m over the sweeps is a voxel or so, finer than the
+# flow head reads (tuning scenes, seed 2000: its box medians gave 37 % of pedestrians the right moving state, the
+# track 94 %). A car's older returns lie metres outside its box; there the flow head is right 95 % of the time.
+TRACKED_CLASSES = (MOVABLE_CLASSES.index("pedestrian"),)
+TRACK_MARGIN = 0.5  # m around a box where its older returns are looked for: a walker's 0.45 s at up to ~1.8 m/s
+TRACK_MIN_SPEED = 0.4  # m/s: slower tracks are a standing body's noise (0.2 m/s at the median); the box keeps its own
+TRACK_BASELINE_BINS = 2  # the track needs returns this many time bins (0.2 s) older than the newest, or more
+
+
+def agent_tracks(motion: torch.Tensor, agents: torch.Tensor, threshold: float, max_time_lag: float) -> torch.Tensor:
+    """[B, K, 2]: each ``TRACKED_CLASSES`` box of ``agents`` [B, K, ≥9] scoring ``threshold`` or more moving as its
+    returns do in the motion image ``motion`` [B, T, X, Y] (``encoder.motion_image``, time-lag bins up to
+    ``max_time_lag``): minus the slope of the returns' centroid, within ``TRACK_MARGIN`` of the box, against the
+    bins' time lag, each bin weighted by its returns (least squares). NaN for the other boxes and where the newest
+    bin or every bin ``TRACK_BASELINE_BINS`` older holds no return (a one-sweep frame)."""
+    tracks = torch.full((*agents.shape[:2], 2), math.nan, device=agents.device)
+    bins, grid = motion.shape[1], tuple(motion.shape[2:])
+    lag = (torch.arange(bins, device=motion.device) + 0.5) * (max_time_lag / bins)  # (T,)
+    low = torch.tensor(RANGE_MIN[:2], device=agents.device)
+    classes = torch.tensor(TRACKED_CLASSES, device=agents.device)
+    for scene, box in torch.nonzero((agents[..., 3] >= threshold) & torch.isin(agents[..., 2].long(), classes)).tolist():
+        row = agents[scene, box].clone()
+        row[5:7] += 2 * TRACK_MARGIN
+        cells = box_columns(row[None], threshold, grid).to(agents.device)
+        centres = low + VOXEL_SIZE * (cells.float() + 0.5)
+        offset = centres - row[:2]
+        cos, sin = row[8].cos(), row[8].sin()
+        inside = (((offset[:, 0] * cos + offset[:, 1] * sin).abs() <= row[5] / 2)
+                  & ((-offset[:, 0] * sin + offset[:, 1] * cos).abs() <= row[6] / 2))
+        cells, centres = cells[inside], centres[inside]
+        counts = motion[scene][:, cells[:, 0], cells[:, 1]].float()  # (T, N)
+        weight = counts.sum(dim=1)  # (T,)
+        if weight[0] == 0 or weight[TRACK_BASELINE_BINS:].sum() == 0:
+            continue
+        centroid = (counts @ centres) / weight.clamp(min=1)[:, None]  # (T, 2)
+        mean_lag = (weight * lag).sum() / weight.sum()
+        mean_centroid = (weight[:, None] * centroid).sum(dim=0) / weight.sum()
+        spread = weight * (lag - mean_lag)
+        slope = (spread[:, None] * (centroid - mean_centroid)).sum(dim=0) / (spread * (lag - mean_lag)).sum()
+        tracks[scene, box] = -slope  # an older return lies where the agent was: behind it
+    return tracks
+
+
+def track_velocities(agents: torch.Tensor, motion: torch.Tensor, threshold: float, max_time_lag: float) -> torch.Tensor:
+    """``agents`` [B, K, 11] (``AGENT_FIELDS``) with the velocity of each box whose :func:`agent_tracks` shows a walk
+    (``TRACK_MIN_SPEED`` or faster) replaced by the track's."""
+    tracks = agent_tracks(motion, agents, threshold, max_time_lag)
+    walks = ~tracks.isnan().any(dim=-1) & (tracks.norm(dim=-1) >= TRACK_MIN_SPEED)
+    agents = agents.clone()
+    agents[..., 9:11] = torch.where(walks[..., None], tracks.to(agents.dtype), agents[..., 9:11])
+    return agents
+
+
+def held_by_tracked(agents: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Whether the box ``index`` [N] of ``agents`` [N, K, ≥3] (:func:`agent_index_at`, −1: none) is of a
+    ``TRACKED_CLASSES`` class."""
+    label = agents[torch.arange(len(index), device=index.device), index.clamp(min=0), 2].long()
+    return (index >= 0) & torch.isin(label, torch.tensor(TRACKED_CLASSES, device=index.device))
+
+
 def box_columns(agents: torch.Tensor, threshold: float, grid: tuple[int, int]) -> torch.Tensor:
     """The bird's-eye cells [N, 2] (i, j) any of one scene's boxes ``agents`` [K, ≥9] scoring ``threshold`` or more
     may cover, on a ``grid`` (X, Y) of voxel columns: where :func:`complete_agents` and ``DrivePI._box_velocities``
@@ -737,15 +798,24 @@ def behind_sources(voxels: torch.Tensor, depth: int, grid: tuple[int, int, int])
 
 
 def fill_agent_flow(flow: torch.Tensor, drawn: torch.Tensor, completed: torch.Tensor, agents: torch.Tensor,
-                    threshold: float) -> torch.Tensor:
+                    threshold: float, tracked: bool = False) -> torch.Tensor:
     """``flow`` [B, X, Y, Z, 2] with the voxels :func:`complete_agents` filled (``drawn`` → ``completed`` labels)
     moving at their box's velocity (``agents`` [B, K, 11], ``AGENT_FIELDS`` vx, vy): the flow head's own flow
-    there, where it never saw the agent, is the likelier wrong (tuning scenes: mAVE 1.25 with it, 1.19 so)."""
+    there, where it never saw the agent, is the likelier wrong (tuning scenes: mAVE 1.25 with it, 1.19 so). With
+    ``tracked``, so does every agent voxel a ``TRACKED_CLASSES`` box holds: a walker moves as one, at its track's
+    velocity (:func:`track_velocities`), which the flow head reads as ~0 (tuning scenes: pedestrians' AVE 0.83 →
+    0.72; every box alike, 0.72 too, but the construction vehicles' 0.98 → 1.13)."""
     flow = flow.clone()
     for scene in range(len(flow)):
-        filled = torch.nonzero(completed[scene] != drawn[scene])
-        if not len(filled):
+        filled = completed[scene] != drawn[scene]
+        candidates = filled | (completed[scene] < len(MOVABLE_CLASSES)) if tracked else filled
+        voxels = torch.nonzero(candidates)
+        if not len(voxels):
             continue
-        index = agent_index_at(voxel_centres(filled), agents[scene][None].expand(len(filled), -1, -1), threshold)
-        flow[scene][tuple(filled.T)] = agents[scene, index.clamp(min=0), 9:11].to(flow.dtype)
+        boxes = agents[scene][None].expand(len(voxels), -1, -1)
+        index = agent_index_at(voxel_centres(voxels), boxes, threshold)
+        moves = filled[tuple(voxels.T)]
+        if tracked:
+            moves |= held_by_tracked(boxes, index)
+        flow[scene][tuple(voxels[moves].T)] = agents[scene, index[moves], 9:11].to(flow.dtype)
     return flow

@@ -3,6 +3,7 @@ prefix, answers are cut where the heads write, and the writer puts the heads' ow
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -349,3 +350,49 @@ def test_voxels_carved_where_the_lidar_saw_clear_through_read_free_at_a_few_voxe
     assert (prefix.seen.permute(0, 2, 3, 1)[tuple(changed.T)] == SEEN_CLEAR).all()  # only where seen clear through
     readout = _assert_voxels_read_as_the_map(model, prefix, labels, flow, changed)
     assert (readout.probs.argmax(dim=1) == readout.label).all()
+
+
+def test_walking_pedestrians_move_as_their_returns_do_in_the_caption_the_map_and_the_answers():
+    """With track_agents, a world scene's walking pedestrians, which the flow head reads as standing, walk as the
+    truth says in the agents a caption names; their voxels move with them in the map, and the answers' voxels
+    (read_voxels) say so too: at moved voxels, next to them and anywhere."""
+    from drivepi.clients.wire import MOVABLE_CLASSES
+    from drivepi.model.checkpoint import load_model
+    from drivepi.model.evaluate import scene_seed
+    from drivepi.model.preprocess import preprocess
+    from drivepi.model.world import generate_scene
+    from drivepi.model.world.config import WorldConfig
+
+    (scene, truth), other = (generate_scene(scene_seed(2000, index), WorldConfig()) for index in (0, 1))  # two walkers in the first
+    model = load_model(DEFAULT_DIR, track_agents=True).eval()
+    untracked = load_model(DEFAULT_DIR, track_agents=False).eval()
+    # One prefix each: a prefix keeps the head inputs (and agents) of the model that first read it.
+    prefix, untracked_prefix = (m.encode(preprocess([scene, other[0]], m.config)) for m in (model, untracked))
+    agents, before = model.objects(prefix)[0], untracked.objects(untracked_prefix)[0]
+    pedestrian = MOVABLE_CLASSES.index("pedestrian")
+    walkers = truth.boxes[(truth.box_labels == pedestrian) & (np.hypot(truth.boxes[:, 7], truth.boxes[:, 8]) > 0.5)]
+    named = agents[(agents[:, 3] >= model.config.object_threshold) & (agents[:, 2] == pedestrian)]
+    moving = named[named[:, 9:11].norm(dim=1) > 0.5]
+    assert len(moving) >= 2 and (before[:, 9:11].norm(dim=1)[agents[:, 2] == pedestrian] < 0.2).all()
+    for walker in moving.numpy():  # each named walker is a true one, walking its way at its speed
+        nearest = walkers[np.argmin(np.hypot(*(walkers[:, :2] - walker[:2]).T))]
+        assert np.hypot(*(nearest[:2] - walker[:2])) < 1.0 and np.hypot(*(nearest[7:9] - walker[9:11])) < 0.5
+    labels, flow = model.dense_heads(prefix)
+    old_labels, old_flow = untracked.dense_heads(untracked_prefix)
+    assert torch.equal(labels, old_labels)  # the track moves voxels; it draws none
+    changed = torch.argwhere((flow - old_flow).abs().amax(dim=-1) > 1e-6)
+    assert len(changed) >= 10
+    every = model.objects(prefix)
+    # Only the pedestrians' voxels move with their boxes (a standing one's at the box's own velocity), and those
+    # filled behind them (up to fill_behind_depth voxels further on).
+    for index in range(2):
+        boxes = every[index][(every[index, :, 3] >= model.config.agent_fill_threshold) & (every[index, :, 2] == pedestrian)]
+        moved = changed[changed[:, 0] == index, 1:3]
+        assert not len(moved) or (torch.cdist(_metres(moved), boxes[:, :2]).min(dim=1).values < 2.0).all()
+    _assert_voxels_read_as_the_map(model, prefix, labels, flow, changed)
+
+
+def _metres(cells: torch.Tensor) -> torch.Tensor:
+    from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
+
+    return torch.tensor(RANGE_MIN[:2]) + VOXEL_SIZE * (cells.float() + 0.5)

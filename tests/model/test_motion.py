@@ -1,8 +1,10 @@
-"""The heads' LiDAR branches: the motion image (flow), the voxel returns (occupancy), and what carries them."""
+"""The heads' LiDAR branches: the motion image (flow), the voxel returns (occupancy), and what carries them; the
+walkers' tracks in the motion image."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
@@ -59,8 +61,9 @@ def test_without_history_keeps_the_newest_bin_of_the_chosen_scenes():
 
 
 def test_heads_given_branches_start_as_they_were_and_their_voxels_read_as_the_map(tmp_path, scenes):
-    # A checkpoint without branches (nor the object head, which reads their maps).
-    before = load_model(DEFAULT_DIR, motion_time_bins=0, use_voxel_returns=False, use_object_head=False)
+    # A checkpoint without branches (nor the object head, which reads their maps, nor its tracks).
+    before = load_model(DEFAULT_DIR, motion_time_bins=0, use_voxel_returns=False, use_object_head=False,
+                        track_agents=False)
     before.save_pretrained(tmp_path)
     net = load_model(tmp_path, motion_time_bins=5, use_voxel_returns=True)
     batch = preprocess(scenes[:2], net.config)
@@ -96,3 +99,46 @@ def test_the_prefix_cache_keeps_the_lidar_images(tmp_path, scenes):
     save_file({name: t.contiguous() for name, t in tensors.items()}, str(cache.path(0)))
     loaded = cache.load(0, torch.device("cpu"))
     assert torch.equal(loaded.motion, prefix.motion) and torch.equal(loaded.returns, prefix.returns)
+
+
+def _box(x: float, y: float, name: str, score: float = 0.9, size: tuple[float, float] = (0.7, 0.7)) -> list[float]:
+    """An agent row (heads.AGENT_FIELDS) standing still by its box's own velocity."""
+    from drivepi.clients.wire import MOVABLE_CLASSES
+
+    return [x, y, MOVABLE_CLASSES.index(name), score, 0.9, *size, 1.8, 0.0, 0.0, 0.0]
+
+
+def _body(x: float, y: float, lag: float) -> list[list[float]]:
+    """Six returns of a body at (x, y), hit ``lag`` seconds ago."""
+    return [[x + dx, y + dy, z, 20.0, lag] for dx in (-0.15, 0.15) for dy in (-0.1, 0.1) for z in (0.8, 1.4)][:6]
+
+
+def test_a_walking_pedestrians_track_is_its_walk_and_a_standing_ones_is_still():
+    from drivepi.model.heads import agent_tracks, track_velocities
+
+    lags = [0.05 * k for k in range(10)]  # ten sweeps, as a world scene's (nuScenes' 20 Hz LiDAR)
+    walker = [p for lag in lags for p in _body(10.1, 5.1 - 1.3 * lag, lag)]  # walking +y at 1.3 m/s
+    stander = [p for lag in lags for p in _body(-8.2, 3.3, lag)]
+    one_sweep = _body(4.3, -12.1, 0.0)  # a keyframe's single sweep: nothing to track
+    car = [p for lag in lags for p in _body(20.3 + 8 * lag, 0.3, lag)]
+    batch = batch_of(walker + stander + one_sweep + car)
+    agents = torch.tensor([[_box(10.1, 5.1, "pedestrian"), _box(-8.2, 3.3, "pedestrian"), _box(4.3, -12.1, "pedestrian"),
+                            _box(20.3, 0.3, "car", size=(4.5, 1.9)), _box(-8.2, 3.3, "pedestrian", score=0.2)]])
+    agents[0, 1, 9:11] = torch.tensor([0.01, 0.02])  # the standing one's own (the flow head's) velocity
+    motion = motion_image(batch, (200, 200), 5, 0.5)
+    tracks = agent_tracks(motion, agents, 0.5, 0.5)[0]
+    assert torch.allclose(tracks[0], torch.tensor([0.0, 1.3]), atol=0.25)
+    assert tracks[1].norm() < 0.1
+    assert tracks[2:].isnan().all()  # one sweep; a car (not tracked); a box below the threshold
+    moved = track_velocities(agents, motion, 0.5, 0.5)[0]
+    assert torch.equal(moved[0, 9:11], tracks[0])  # the walk replaces the box's velocity
+    assert torch.equal(moved[1:], agents[0, 1:])  # a still track keeps the box's own; the others are untouched
+
+
+def test_tracking_agents_without_the_motion_image_or_an_object_head_is_refused():
+    from drivepi.model.config import DrivePIConfig
+
+    for missing in ({"motion_time_bins": 0, "use_object_head": True}, {"motion_time_bins": 5, "use_object_head": False}):
+        with pytest.raises(ValueError, match="track_agents"):
+            DrivePIConfig(track_agents=True, **missing)
+    assert DrivePIConfig(track_agents=True, motion_time_bins=5, use_object_head=True).track_agents
