@@ -147,9 +147,9 @@ class DrivePIConfig(PreTrainedConfig):
     # What the occupancy head (and the completions above) draw where the newest sweep saw clear through, away from
     # every return and above the road (encoder.SEEN_CLEAR), is free (heads.carve_seen).
     carve_seen_through: bool = False
-    # The pedestrians' boxes move as their returns do across the sweeps (heads.agent_tracks), where the returns
-    # show a walk; then every agent voxel such a box holds moves with it (heads.fill_agent_flow). Needs
-    # motion_time_bins (the motion image) and an object head.
+    # Pedestrians move as their returns do across the sweeps, where the returns show a walk: the object head's
+    # boxes (heads.agent_tracks) and every voxel drawn as a pedestrian (heads.walk_flow). Needs motion_time_bins
+    # (the motion image) and an object head.
     track_agents: bool = False
     action_hidden: int = 256
     diffusion_train_steps: int = 1000

@@ -71,14 +71,17 @@ from .heads import (
     box_columns,
     box_medians,
     carve_seen,
+    column_tracks,
+    column_tracks_at,
     column_voxels,
     complete_agents,
     fill_agent_flow,
     fill_behind,
-    held_by_tracked,
     in_ego_clearance,
     track_velocities,
     voxel_centres,
+    walk_flow,
+    walking,
 )
 from .layout import PromptLayout
 from .predict import Prediction, predict
@@ -188,7 +191,8 @@ def row_scenes(rows: torch.Tensor, num_rows: int, num_scenes: int) -> torch.Tens
 
 def head_maps_nbytes(heads: HeadInputs) -> int:
     """Bytes of the maps a prefix keeps once its heads have read it (``PrefixState.heads``): F_out, the dense
-    neck's map, the LiDAR branches' maps and the decoded agents (the ego status and command are the prefix's own)."""
+    neck's map, the LiDAR branches' maps and the decoded agents (the ego status, the command, the seen-through image
+    and the motion image the tracks read are the prefix's own tensors)."""
     return sum(t.numel() * t.element_size()
                for t in (heads.features, heads.dense, heads.motion, heads.returns, heads.agents) if t is not None)
 
@@ -444,17 +448,20 @@ class DrivePI(PreTrainedModel):
                        threshold: float | None) -> tuple[torch.Tensor, torch.Tensor]:
         """The route's labels and flow from the heads' ``drawn`` labels and ``flow`` (:meth:`drawn_maps`): agent
         boxes scoring ``threshold`` or more completed (None: none), then the fill behind and the carve as the
-        config says, and flow kept on agents alone. ``threshold`` is the config's for the route; a tuning bench
+        config says, the walkers' voxels moving at their columns' tracks (``config.track_agents``), and flow kept
+        on agents alone. ``threshold`` is the config's for the route; a tuning bench
         tries others."""
         labels = drawn
         if threshold is not None and "objects" in self.heads:
             agents = self.agents(inputs, drawn, flow)
             labels = complete_agents(drawn, agents, threshold)
-            flow = fill_agent_flow(flow, drawn, labels, agents, threshold, tracked=self.config.track_agents)
+            flow = fill_agent_flow(flow, drawn, labels, agents, threshold)
         if self.config.fill_behind_depth:
             labels, flow = fill_behind(labels, flow, drawn, self.config.fill_behind_depth, inputs.seen)
         if self.config.carve_seen_through and inputs.seen is not None:
             labels = carve_seen(labels, inputs.seen)
+        if inputs.motion_counts is not None:  # config.track_agents
+            flow = walk_flow(labels, flow, column_tracks(inputs.motion_counts, self.config.max_time_lag))
         return labels, agents_only(flow, labels)
 
     def drawn_maps(self, inputs: HeadInputs) -> tuple[torch.Tensor, torch.Tensor]:
@@ -563,7 +570,6 @@ class DrivePI(PreTrainedModel):
             found = box[:, 2].long()
             label = torch.where(fill, found, label)
             flow = torch.where(fill[:, None], box[:, 9:11].to(flow.dtype), flow)  # as fill_agent_flow
-            flow = self._tracked_flow(inputs, scenes, voxels, label, flow)
             probs = torch.where(fill[:, None], nn.functional.one_hot(found, probs.shape[1]).to(probs), probs)
         seen = None if inputs.seen is None else inputs.seen[scenes, voxels[:, 2], voxels[:, 0], voxels[:, 1]]
         if self.config.fill_behind_depth:  # as dense_heads goes on (fill_behind)
@@ -580,6 +586,9 @@ class DrivePI(PreTrainedModel):
             carved = seen == SEEN_CLEAR
             label = label.masked_fill(carved, FREE_LABEL)
             probs[carved] = nn.functional.one_hot(label[carved], probs.shape[1]).to(probs)
+        if inputs.motion_counts is not None:  # as dense_heads ends (walk_flow)
+            tracks = column_tracks_at(inputs.motion_counts, scenes, voxels[:, :2], self.config.max_time_lag)
+            flow = torch.where(walking(label, tracks)[:, None], tracks.to(flow.dtype), flow)
         return VoxelReadout(probs, label, agents_only(flow, label))
 
     def _drawn_at(self, inputs: HeadInputs, scenes: torch.Tensor,
@@ -614,21 +623,7 @@ class DrivePI(PreTrainedModel):
         index[valid] = torch.arange(len(cells), device=voxels.device)
         best = index[torch.arange(len(voxels), device=voxels.device), ranked.argmin(dim=1)]
         found = ranked.min(dim=1).values < never
-        flow = self._tracked_flow(inputs, scenes, cells[best], drawn[best], flow[best])  # the source's, as the map's
-        return torch.where(found, drawn[best], none), torch.where(found[:, None], flow, no_flow)
-
-    def _tracked_flow(self, inputs: HeadInputs, scenes: torch.Tensor, voxels: torch.Tensor, label: torch.Tensor,
-                      flow: torch.Tensor) -> torch.Tensor:
-        """``flow`` [N, 2] at ``voxels`` [N, 3] of labels ``label`` [N] with each agent voxel a tracked box holds
-        moving at the box's velocity, as :func:`heads.fill_agent_flow` draws it with ``config.track_agents``."""
-        threshold = self.config.agent_fill_threshold
-        if not self.config.track_agents or threshold is None or "objects" not in self.heads or not len(voxels):
-            return flow
-        agents = self.agents(inputs)[scenes]
-        index = agent_index_at(voxel_centres(voxels), agents, threshold)
-        moves = (label < len(MOVABLE_CLASSES)) & held_by_tracked(agents, index)
-        box = agents[torch.arange(len(voxels), device=voxels.device), index.clamp(min=0), 9:11]
-        return torch.where(moves[:, None], box.to(flow.dtype), flow)
+        return torch.where(found, drawn[best], none), torch.where(found[:, None], flow[best], no_flow)
 
     # ------------------------------------------------------------------------------------------ text
 

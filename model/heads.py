@@ -636,38 +636,80 @@ TRACK_MIN_SPEED = 0.4  # m/s: slower tracks are a standing body's noise (0.2 m/s
 TRACK_BASELINE_BINS = 2  # the track needs returns this many time bins (0.2 s) older than the newest, or more
 
 
+def fit_tracks(weight: torch.Tensor, moments: torch.Tensor, max_time_lag: float) -> torch.Tensor:
+    """[..., 2] m/s: how returns move across the time-lag bins, from their count in each bin ``weight`` [..., T]
+    and the sums ``moments`` [..., T, 2] of their cells' indices (i, j): minus the slope of the returns' centroid
+    against the bins' lag (bins up to ``max_time_lag``), each bin weighted by its returns (least squares) — an
+    older return lies where the agent was, behind it. NaN where the newest bin or every bin ``TRACK_BASELINE_BINS``
+    older holds no return (a one-sweep frame). Counts and index sums are whole numbers, exact in float32, so the
+    map's and one voxel's tracks agree."""
+    bins = weight.shape[-1]
+    lag = (torch.arange(bins, device=weight.device) + 0.5) * (max_time_lag / bins)  # (T,)
+    total = weight.sum(dim=-1, keepdim=True).clamp(min=1)
+    centroid = moments * VOXEL_SIZE / weight.clamp(min=1)[..., None]  # (..., T, 2) m
+    mean_lag = (weight * lag).sum(dim=-1, keepdim=True) / total
+    mean_centroid = (weight[..., None] * centroid).sum(dim=-2, keepdim=True) / total[..., None]
+    spread = weight * (lag - mean_lag)
+    slope = ((spread[..., None] * (centroid - mean_centroid)).sum(dim=-2)
+             / (spread * (lag - mean_lag)).sum(dim=-1).clamp(min=1e-9)[..., None])
+    tracked = (weight[..., 0] > 0) & (weight[..., TRACK_BASELINE_BINS:].sum(dim=-1) > 0)
+    return torch.where(tracked[..., None], -slope, torch.full_like(slope, math.nan))
+
+
 def agent_tracks(motion: torch.Tensor, agents: torch.Tensor, threshold: float, max_time_lag: float) -> torch.Tensor:
     """[B, K, 2]: each ``TRACKED_CLASSES`` box of ``agents`` [B, K, ≥9] scoring ``threshold`` or more moving as its
-    returns do in the motion image ``motion`` [B, T, X, Y] (``encoder.motion_image``, time-lag bins up to
-    ``max_time_lag``): minus the slope of the returns' centroid, within ``TRACK_MARGIN`` of the box, against the
-    bins' time lag, each bin weighted by its returns (least squares). NaN for the other boxes and where the newest
-    bin or every bin ``TRACK_BASELINE_BINS`` older holds no return (a one-sweep frame)."""
+    returns within ``TRACK_MARGIN`` of it do in the motion image ``motion`` [B, T, X, Y] (``encoder.motion_image``,
+    time-lag bins up to ``max_time_lag``; :func:`fit_tracks`). NaN for the other boxes and where untracked."""
     tracks = torch.full((*agents.shape[:2], 2), math.nan, device=agents.device)
-    bins, grid = motion.shape[1], tuple(motion.shape[2:])
-    lag = (torch.arange(bins, device=motion.device) + 0.5) * (max_time_lag / bins)  # (T,)
+    grid = tuple(motion.shape[2:])
     low = torch.tensor(RANGE_MIN[:2], device=agents.device)
     classes = torch.tensor(TRACKED_CLASSES, device=agents.device)
     for scene, box in torch.nonzero((agents[..., 3] >= threshold) & torch.isin(agents[..., 2].long(), classes)).tolist():
         row = agents[scene, box].clone()
         row[5:7] += 2 * TRACK_MARGIN
         cells = box_columns(row[None], threshold, grid).to(agents.device)
-        centres = low + VOXEL_SIZE * (cells.float() + 0.5)
-        offset = centres - row[:2]
+        offset = low + VOXEL_SIZE * (cells.float() + 0.5) - row[:2]
         cos, sin = row[8].cos(), row[8].sin()
         inside = (((offset[:, 0] * cos + offset[:, 1] * sin).abs() <= row[5] / 2)
                   & ((-offset[:, 0] * sin + offset[:, 1] * cos).abs() <= row[6] / 2))
-        cells, centres = cells[inside], centres[inside]
+        cells = cells[inside]
         counts = motion[scene][:, cells[:, 0], cells[:, 1]].float()  # (T, N)
-        weight = counts.sum(dim=1)  # (T,)
-        if weight[0] == 0 or weight[TRACK_BASELINE_BINS:].sum() == 0:
-            continue
-        centroid = (counts @ centres) / weight.clamp(min=1)[:, None]  # (T, 2)
-        mean_lag = (weight * lag).sum() / weight.sum()
-        mean_centroid = (weight[:, None] * centroid).sum(dim=0) / weight.sum()
-        spread = weight * (lag - mean_lag)
-        slope = (spread[:, None] * (centroid - mean_centroid)).sum(dim=0) / (spread * (lag - mean_lag)).sum()
-        tracks[scene, box] = -slope  # an older return lies where the agent was: behind it
+        tracks[scene, box] = fit_tracks(counts.sum(dim=1), counts @ cells.float(), max_time_lag)
     return tracks
+
+
+WALK_WINDOW = 2  # cells each side of a column whose returns column_tracks reads: a 2 m square, a walker and its trail
+# The slowest column track a voxel takes (walking): a square of 2 m holds more than one body's returns, and what
+# the ego's moving view of a standing one shifts. On the 24 tuning scenes' columns drawn as pedestrians, at 0.4 /
+# 0.6 / 0.8 m/s: 84 / 77 / 66 % of the walkers' said walking, 21 / 6 / 5 % of the standing ones'.
+WALK_MIN_SPEED = 0.6
+
+
+def column_tracks(motion: torch.Tensor, max_time_lag: float) -> torch.Tensor:
+    """[B, X, Y, 2]: how the returns of the motion image ``motion`` [B, T, X, Y] in the (2·``WALK_WINDOW`` + 1)²
+    cells centred on each voxel column (fewer at the map's edge) move across the sweeps (:func:`fit_tracks`)."""
+    counts = motion.float()
+    b, bins, x, y = counts.shape
+    size = 2 * WALK_WINDOW + 1
+    ones = torch.ones(1, 1, size, size, device=motion.device)
+
+    def window(image: torch.Tensor) -> torch.Tensor:  # [B, T, X, Y] summed over each column's window → [B, X, Y, T]
+        return F.conv2d(image.reshape(b * bins, 1, x, y), ones, padding=WALK_WINDOW).view(b, bins, x, y).permute(0, 2, 3, 1)
+
+    i = torch.arange(x, device=motion.device, dtype=counts.dtype)[:, None]
+    j = torch.arange(y, device=motion.device, dtype=counts.dtype)[None, :]
+    return fit_tracks(window(counts), torch.stack([window(counts * i), window(counts * j)], dim=-1), max_time_lag)
+
+
+def column_tracks_at(motion: torch.Tensor, scenes: torch.Tensor, cells: torch.Tensor, max_time_lag: float) -> torch.Tensor:
+    """[N, 2]: :func:`column_tracks` at the columns ``cells`` [N, 2] of scenes ``scenes`` [N] alone."""
+    reach = torch.arange(-WALK_WINDOW, WALK_WINDOW + 1, device=cells.device)
+    window = cells[:, None, :] + torch.cartesian_prod(reach, reach)  # (N, W, 2)
+    inside = _in_grid(window, tuple(motion.shape[2:]))
+    clamped = torch.minimum(window.clamp(min=0), torch.tensor(motion.shape[2:], device=cells.device) - 1)
+    counts = motion[scenes[:, None], :, clamped[..., 0], clamped[..., 1]].float() * inside[..., None]  # (N, W, T)
+    moments = (counts[..., None] * window[:, :, None, :].float()).sum(dim=1)  # (N, T, 2)
+    return fit_tracks(counts.sum(dim=1), moments, max_time_lag)
 
 
 def track_velocities(agents: torch.Tensor, motion: torch.Tensor, threshold: float, max_time_lag: float) -> torch.Tensor:
@@ -678,13 +720,6 @@ def track_velocities(agents: torch.Tensor, motion: torch.Tensor, threshold: floa
     agents = agents.clone()
     agents[..., 9:11] = torch.where(walks[..., None], tracks.to(agents.dtype), agents[..., 9:11])
     return agents
-
-
-def held_by_tracked(agents: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """Whether the box ``index`` [N] of ``agents`` [N, K, ≥3] (:func:`agent_index_at`, −1: none) is of a
-    ``TRACKED_CLASSES`` class."""
-    label = agents[torch.arange(len(index), device=index.device), index.clamp(min=0), 2].long()
-    return (index >= 0) & torch.isin(label, torch.tensor(TRACKED_CLASSES, device=index.device))
 
 
 def box_columns(agents: torch.Tensor, threshold: float, grid: tuple[int, int]) -> torch.Tensor:
@@ -798,24 +833,30 @@ def behind_sources(voxels: torch.Tensor, depth: int, grid: tuple[int, int, int])
 
 
 def fill_agent_flow(flow: torch.Tensor, drawn: torch.Tensor, completed: torch.Tensor, agents: torch.Tensor,
-                    threshold: float, tracked: bool = False) -> torch.Tensor:
+                    threshold: float) -> torch.Tensor:
     """``flow`` [B, X, Y, Z, 2] with the voxels :func:`complete_agents` filled (``drawn`` → ``completed`` labels)
     moving at their box's velocity (``agents`` [B, K, 11], ``AGENT_FIELDS`` vx, vy): the flow head's own flow
-    there, where it never saw the agent, is the likelier wrong (tuning scenes: mAVE 1.25 with it, 1.19 so). With
-    ``tracked``, so does every agent voxel a ``TRACKED_CLASSES`` box holds: a walker moves as one, at its track's
-    velocity (:func:`track_velocities`), which the flow head reads as ~0 (tuning scenes: pedestrians' AVE 0.83 →
-    0.72; every box alike, 0.72 too, but the construction vehicles' 0.98 → 1.13)."""
+    there, where it never saw the agent, is the likelier wrong (tuning scenes: mAVE 1.25 with it, 1.19 so)."""
     flow = flow.clone()
     for scene in range(len(flow)):
-        filled = completed[scene] != drawn[scene]
-        candidates = filled | (completed[scene] < len(MOVABLE_CLASSES)) if tracked else filled
-        voxels = torch.nonzero(candidates)
-        if not len(voxels):
+        filled = torch.nonzero(completed[scene] != drawn[scene])
+        if not len(filled):
             continue
-        boxes = agents[scene][None].expand(len(voxels), -1, -1)
-        index = agent_index_at(voxel_centres(voxels), boxes, threshold)
-        moves = filled[tuple(voxels.T)]
-        if tracked:
-            moves |= held_by_tracked(boxes, index)
-        flow[scene][tuple(voxels[moves].T)] = agents[scene, index[moves], 9:11].to(flow.dtype)
+        index = agent_index_at(voxel_centres(filled), agents[scene][None].expand(len(filled), -1, -1), threshold)
+        flow[scene][tuple(filled.T)] = agents[scene, index.clamp(min=0), 9:11].to(flow.dtype)
     return flow
+
+
+def walking(label: torch.Tensor, tracks: torch.Tensor) -> torch.Tensor:
+    """Where a voxel of class ``label`` […] moves as its column's returns do (``tracks`` […, 2], :func:`column_tracks`):
+    a ``TRACKED_CLASSES`` voxel whose column shows a walk (``WALK_MIN_SPEED`` or faster)."""
+    walk = ~tracks.isnan().any(dim=-1) & (tracks.norm(dim=-1) >= WALK_MIN_SPEED)
+    return torch.isin(label, torch.tensor(TRACKED_CLASSES, device=label.device)) & walk
+
+
+def walk_flow(labels: torch.Tensor, flow: torch.Tensor, tracks: torch.Tensor) -> torch.Tensor:
+    """``flow`` [B, X, Y, Z, 2] with every voxel of ``labels`` [B, X, Y, Z] :func:`walking` by its column's track
+    (``tracks`` [B, X, Y, 2], :func:`column_tracks`) moving at it: a walk of ~0.5 m over the sweeps is a voxel or
+    so, finer than the flow head reads (tuning scenes: pedestrians' AVE 0.83 → 0.30)."""
+    column = tracks[:, :, :, None, :].expand(*labels.shape, 2)
+    return torch.where(walking(labels, column)[..., None], column.to(flow.dtype), flow)

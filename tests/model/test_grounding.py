@@ -354,8 +354,9 @@ def test_voxels_carved_where_the_lidar_saw_clear_through_read_free_at_a_few_voxe
 
 def test_walking_pedestrians_move_as_their_returns_do_in_the_caption_the_map_and_the_answers():
     """With track_agents, a world scene's walking pedestrians, which the flow head reads as standing, walk as the
-    truth says in the agents a caption names; their voxels move with them in the map, and the answers' voxels
-    (read_voxels) say so too: at moved voxels, next to them and anywhere."""
+    truth says: in the agents a caption names (their boxes' tracks) and in the map, where the voxels drawn as
+    pedestrians move as their columns' returns do; the answers' voxels (read_voxels) say so too, at moved
+    voxels, next to them and anywhere."""
     from drivepi.clients.wire import MOVABLE_CLASSES
     from drivepi.model.checkpoint import load_model
     from drivepi.model.evaluate import scene_seed
@@ -379,16 +380,19 @@ def test_walking_pedestrians_move_as_their_returns_do_in_the_caption_the_map_and
         assert np.hypot(*(nearest[:2] - walker[:2])) < 1.0 and np.hypot(*(nearest[7:9] - walker[9:11])) < 0.5
     labels, flow = model.dense_heads(prefix)
     old_labels, old_flow = untracked.dense_heads(untracked_prefix)
-    assert torch.equal(labels, old_labels)  # the track moves voxels; it draws none
+    assert torch.equal(labels, old_labels)  # the tracks move voxels; they draw none
     changed = torch.argwhere((flow - old_flow).abs().amax(dim=-1) > 1e-6)
-    assert len(changed) >= 10
-    every = model.objects(prefix)
-    # Only the pedestrians' voxels move with their boxes (a standing one's at the box's own velocity), and those
-    # filled behind them (up to fill_behind_depth voxels further on).
-    for index in range(2):
-        boxes = every[index][(every[index, :, 3] >= model.config.agent_fill_threshold) & (every[index, :, 2] == pedestrian)]
-        moved = changed[changed[:, 0] == index, 1:3]
-        assert not len(moved) or (torch.cdist(_metres(moved), boxes[:, :2]).min(dim=1).values < 2.0).all()
+    assert len(changed) >= 10 and (labels[tuple(changed.T)] == pedestrian).all()
+    # The first scene's moved voxels are its walkers' (all but a column the head drew as a pedestrian 7 m from any
+    # agent and a standing pedestrian's two, their returns shifting as the ego's view of them does), moving their
+    # way: within 2 m of one, at its velocity.
+    first = changed[changed[:, 0] == 0]
+    distance = torch.cdist(_metres(first[:, 1:3]), torch.from_numpy(walkers[:, :2]))
+    near = distance.min(dim=1).values < 2.0
+    assert len(first) >= 10 and near.float().mean() >= 0.8
+    truth_velocity = torch.from_numpy(walkers[distance.argmin(dim=1), 7:9])
+    error, old_error = ((f[tuple(first.T)] - truth_velocity).norm(dim=1)[near] for f in (flow, old_flow))
+    assert error.median() < 0.6 * old_error.median()  # the flow head's error is about their speed
     _assert_voxels_read_as_the_map(model, prefix, labels, flow, changed)
 
 

@@ -142,3 +142,33 @@ def test_tracking_agents_without_the_motion_image_or_an_object_head_is_refused()
         with pytest.raises(ValueError, match="track_agents"):
             DrivePIConfig(track_agents=True, **missing)
     assert DrivePIConfig(track_agents=True, motion_time_bins=5, use_object_head=True).track_agents
+
+
+def test_a_columns_track_reads_the_walk_around_it_and_only_pedestrian_voxels_take_it():
+    from drivepi.clients.wire import FREE_LABEL, MOVABLE_CLASSES
+    from drivepi.model.heads import column_tracks, column_tracks_at, walk_flow
+
+    lags = [0.05 * k for k in range(10)]
+    walker = [p for lag in lags for p in _body(10.1, 5.1 - 1.3 * lag, lag)]  # walking +y at 1.3 m/s
+    pole = [p for lag in lags for p in _body(-8.2, 3.3, lag)]
+    one_sweep = _body(4.3, -12.1, 0.0)
+    motion = motion_image(batch_of(walker + pole + one_sweep), (200, 200), 5, 0.5)
+    tracks = column_tracks(motion, 0.5)
+    assert tracks.shape == (1, 200, 200, 2)
+    assert torch.allclose(tracks[0][cell(10.1, 5.1)], torch.tensor([0.0, 1.3]), atol=0.25)
+    assert torch.allclose(tracks[0][cell(10.1, 4.5)], torch.tensor([0.0, 1.3]), atol=0.25)  # a column of its trail
+    assert tracks[0][cell(-8.2, 3.3)].norm() < 0.1
+    assert tracks[0][cell(4.3, -12.1)].isnan().all() and tracks[0][cell(-30.0, 30.0)].isnan().all()
+    columns = torch.tensor([cell(10.1, 5.1), cell(10.1, 4.5), cell(-8.2, 3.3), cell(4.3, -12.1), (0, 0), (199, 199), (0, 199)])
+    alone = column_tracks_at(motion, torch.zeros(len(columns), dtype=torch.long), columns, 0.5)
+    assert torch.allclose(alone, tracks[0][tuple(columns.T)], atol=1e-5, equal_nan=True)  # as the answers read them
+    labels = torch.full((1, 200, 200, 16), FREE_LABEL, dtype=torch.uint8)
+    flow = torch.full((1, 200, 200, 16, 2), 0.01)
+    i, j = cell(10.1, 5.1)
+    labels[0, i, j, 4] = MOVABLE_CLASSES.index("pedestrian")
+    labels[0, i, j, 5] = MOVABLE_CLASSES.index("car")
+    labels[0, (*cell(-8.2, 3.3), 4)] = MOVABLE_CLASSES.index("pedestrian")
+    moved = walk_flow(labels, flow, tracks)
+    assert torch.equal(moved[0, i, j, 4], tracks[0, i, j])  # the walker's voxel walks
+    changed = (moved != flow).any(dim=-1)
+    assert changed.sum() == 1  # not the car's voxel above it, the standing body's, or any free voxel
