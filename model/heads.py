@@ -557,14 +557,20 @@ class ObjectHead(DenseHead):
 AGENT_FIELDS = ("x", "y", "class", "score", "z", "length", "width", "height", "yaw", "vx", "vy")
 
 
+def in_footprint(offset: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
+    """Whether each bird's-eye ``offset`` [..., 2] (metres from a box's centre) lies within the length and width of
+    its box ``agents`` [..., ≥9] (``AGENT_FIELDS``), turned by the box's yaw."""
+    cos, sin = agents[..., 8].cos(), agents[..., 8].sin()
+    along, across = offset[..., 0] * cos + offset[..., 1] * sin, -offset[..., 0] * sin + offset[..., 1] * cos
+    return (along.abs() <= agents[..., 5] / 2) & (across.abs() <= agents[..., 6] / 2)
+
+
 def agent_index_at(points: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:
     """The index of the strongest agent box holding each of ``points`` [N, 3] (metres), among ``agents`` [N, K, ≥9]
     (each point's scene's, ``ObjectHead.decode``) scoring ``threshold`` or more; −1 where none holds it."""
     offset = points[:, None, :] - agents[..., [0, 1, 4]]  # (N, K, 3)
-    cos, sin = agents[..., 8].cos(), agents[..., 8].sin()
-    along, across = offset[..., 0] * cos + offset[..., 1] * sin, -offset[..., 0] * sin + offset[..., 1] * cos
-    inside = ((along.abs() <= agents[..., 5] / 2) & (across.abs() <= agents[..., 6] / 2)
-              & (offset[..., 2].abs() <= agents[..., 7] / 2) & (agents[..., 3] >= threshold))
+    inside = (in_footprint(offset[..., :2], agents) & (offset[..., 2].abs() <= agents[..., 7] / 2)
+              & (agents[..., 3] >= threshold))
     score = torch.where(inside, agents[..., 3], torch.full_like(agents[..., 3], -1.0))
     best = score.argmax(dim=1)
     return torch.where(inside.any(dim=1), best, torch.full_like(best, -1))
@@ -668,11 +674,7 @@ def agent_tracks(motion: torch.Tensor, agents: torch.Tensor, threshold: float, m
         row = agents[scene, box].clone()
         row[5:7] += 2 * TRACK_MARGIN
         cells = box_columns(row[None], threshold, grid).to(agents.device)
-        offset = low + VOXEL_SIZE * (cells.float() + 0.5) - row[:2]
-        cos, sin = row[8].cos(), row[8].sin()
-        inside = (((offset[:, 0] * cos + offset[:, 1] * sin).abs() <= row[5] / 2)
-                  & ((-offset[:, 0] * sin + offset[:, 1] * cos).abs() <= row[6] / 2))
-        cells = cells[inside]
+        cells = cells[in_footprint(low + VOXEL_SIZE * (cells.float() + 0.5) - row[:2], row)]
         counts = motion[scene][:, cells[:, 0], cells[:, 1]].float()  # (T, N)
         tracks[scene, box] = fit_tracks(counts.sum(dim=1), counts @ cells.float(), max_time_lag)
     return tracks

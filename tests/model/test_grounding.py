@@ -360,6 +360,7 @@ def test_walking_pedestrians_move_as_their_returns_do_in_the_caption_the_map_and
     from drivepi.clients.wire import MOVABLE_CLASSES
     from drivepi.model.checkpoint import load_model
     from drivepi.model.evaluate import scene_seed
+    from drivepi.model.heads import voxel_centres
     from drivepi.model.preprocess import preprocess
     from drivepi.model.world import generate_scene
     from drivepi.model.world.config import WorldConfig
@@ -387,7 +388,7 @@ def test_walking_pedestrians_move_as_their_returns_do_in_the_caption_the_map_and
     # agent and a standing pedestrian's two, their returns shifting as the ego's view of them does), moving their
     # way: within 2 m of one, at its velocity.
     first = changed[changed[:, 0] == 0]
-    distance = torch.cdist(_metres(first[:, 1:3]), torch.from_numpy(walkers[:, :2]))
+    distance = torch.cdist(voxel_centres(first[:, 1:])[:, :2], torch.from_numpy(walkers[:, :2]))
     near = distance.min(dim=1).values < 2.0
     assert len(first) >= 10 and near.float().mean() >= 0.8
     truth_velocity = torch.from_numpy(walkers[distance.argmin(dim=1), 7:9])
@@ -395,8 +396,3 @@ def test_walking_pedestrians_move_as_their_returns_do_in_the_caption_the_map_and
     assert error.median() < 0.6 * old_error.median()  # the flow head's error is about their speed
     _assert_voxels_read_as_the_map(model, prefix, labels, flow, changed)
 
-
-def _metres(cells: torch.Tensor) -> torch.Tensor:
-    from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
-
-    return torch.tensor(RANGE_MIN[:2]) + VOXEL_SIZE * (cells.float() + 0.5)
