@@ -584,8 +584,9 @@ def agents_at(points: torch.Tensor, agents: torch.Tensor, threshold: float) -> t
 
 
 def voxel_centres(voxels: torch.Tensor) -> torch.Tensor:
-    """Metres [N, 3] of voxel indices [N, 3]."""
-    return torch.tensor(RANGE_MIN, device=voxels.device) + VOXEL_SIZE * (voxels.float() + 0.5)
+    """Metres [N, D] of the centres of voxel indices [N, 3] or bird's-eye cell indices [N, 2] (i, j)."""
+    low = torch.tensor(RANGE_MIN[: voxels.shape[-1]], device=voxels.device)
+    return low + VOXEL_SIZE * (voxels.float() + 0.5)
 
 
 def complete_agents(labels: torch.Tensor, agents: torch.Tensor, threshold: float) -> torch.Tensor:
@@ -668,13 +669,12 @@ def agent_tracks(motion: torch.Tensor, agents: torch.Tensor, threshold: float, m
     time-lag bins up to ``max_time_lag``; :func:`fit_tracks`). NaN for the other boxes and where untracked."""
     tracks = torch.full((*agents.shape[:2], 2), math.nan, device=agents.device)
     grid = tuple(motion.shape[2:])
-    low = torch.tensor(RANGE_MIN[:2], device=agents.device)
     classes = torch.tensor(TRACKED_CLASSES, device=agents.device)
     for scene, box in torch.nonzero((agents[..., 3] >= threshold) & torch.isin(agents[..., 2].long(), classes)).tolist():
         row = agents[scene, box].clone()
         row[5:7] += 2 * TRACK_MARGIN
         cells = box_columns(row[None], threshold, grid).to(agents.device)
-        cells = cells[in_footprint(low + VOXEL_SIZE * (cells.float() + 0.5) - row[:2], row)]
+        cells = cells[in_footprint(voxel_centres(cells) - row[:2], row)]
         counts = motion[scene][:, cells[:, 0], cells[:, 1]].float()  # (T, N)
         tracks[scene, box] = fit_tracks(counts.sum(dim=1), counts @ cells.float(), max_time_lag)
     return tracks
@@ -757,7 +757,7 @@ def cells_behind(cells: torch.Tensor, step: int) -> torch.Tensor:
     ray from the LiDAR (``encoder.LIDAR_ORIGIN``) through each cell's centre: where a ray that ends in a cell would
     go on to."""
     low, lidar = (torch.tensor(xy, device=cells.device) for xy in (RANGE_MIN[:2], LIDAR_ORIGIN[:2]))
-    ray = low + VOXEL_SIZE * (cells.float() + 0.5) - lidar  # never zero: the LiDAR is at no cell's centre
+    ray = voxel_centres(cells) - lidar  # never zero: the LiDAR is at no cell's centre
     beyond = lidar + ray * (1.0 + step * VOXEL_SIZE / ray.norm(dim=1, keepdim=True))
     return ((beyond - low) / VOXEL_SIZE).floor().long()
 
