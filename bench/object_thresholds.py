@@ -7,7 +7,7 @@ head draws it; either way then filled behind and carved as the model's config sa
 the route's own chain) it prints status and class accuracy at the data engine's asked voxels, as the answers read them, with RayIoU, mAVE and mIoU of the
 completed map (its filled voxels moving with their boxes). For each caption threshold
 (``config.object_threshold``: the score an agent needs to be named) it prints the caption facts about agents (the objects named and the per-class
-counts, ``metrics.qa.caption_facts``) against the occupancy's connected groups, and the object head's recall
+counts, ``metrics.qa.caption_facts_by_kind``) against the occupancy's connected groups, and the object head's recall
 and precision at it (``metrics.objects.object_matches``); the counts, from every centre's score
 (``dataengine.expected_counts``), do not depend on it. The heads run once per scene; only the thresholds vary.
 """
@@ -25,7 +25,7 @@ from drivepi.model import prompts
 from drivepi.model.checkpoint import load_model
 from drivepi.model.evaluate import CAPTION_TRUTH_RADIUS, EvalConfig, held_out_scenes
 from drivepi.model.metrics.objects import OBJECT_COUNTS, object_matches, object_percentages
-from drivepi.model.metrics.qa import caption_facts
+from drivepi.model.metrics.qa import caption_facts_by_kind
 from drivepi.model.metrics.ray import RayIoUAccumulator
 from drivepi.model.metrics.voxel import VoxelIoUAccumulator
 from drivepi.model.preprocess import preprocess
@@ -45,7 +45,8 @@ CAPTION_THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7)
 def agent_facts(objects: tuple, counts: dict, truth: Caption) -> list[bool]:
     """The facts a caption with these agents states about them (its objects named, its counts)."""
     caption = Caption(truth.ego_speed, truth.layout, truth.action, objects, counts, truth.cones, truth.barriers)
-    return caption_facts(caption, truth)[3:-2]  # after ego speed, layout and action; before cones and barriers
+    facts = caption_facts_by_kind(caption, truth)
+    return facts["objects"] + facts["counts"]
 
 
 def main() -> None:

@@ -44,6 +44,7 @@ from .metrics.objects import (
     object_matches,
     object_percentages,
 )
+from .metrics.qa import CAPTION_FACT_KINDS
 from .metrics.ray import RayIoUAccumulator
 from .metrics.voxel import VoxelIoUAccumulator
 from .preprocess import preprocess
@@ -249,7 +250,9 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
                               _cell(text.get("exact_match"))]) + " |",
             "",
             f"Captions: {_cell(text.get('caption/parsed'))} % parse back to facts; "
-            f"{_cell(text.get('caption/facts'))} % of the facts they state are true",
+            f"{_cell(text.get('caption/facts'))} % of the facts they state are true; by kind (the kind's share of "
+            "the facts): " + "; ".join(f"{kind} {_cell(text.get(f'caption/facts/{kind}'))} % "
+                                     f"({_cell(text.get(f'caption/share/{kind}'))} %)" for kind in CAPTION_FACT_KINDS),
             "",
             "Status accuracy by the asked voxel: " + "; ".join(
                 f"{label} {_cell(text.get(f'status/{kind}_accuracy'))} % ({_cell(text.get(f'status/{kind}_share'))} % "

@@ -115,33 +115,52 @@ def _sector_gap(a: str, b: str) -> int:
     return min(gap, len(DIRECTIONS) - gap)
 
 
-def caption_facts(caption: Caption, truth: Caption) -> list[bool]:
-    """Each fact a parsed caption states, true or not against the scene's truth (``truth`` lists every agent).
+CAPTION_FACT_KINDS = ("ego_speed", "layout", "action", "objects", "counts", "cones", "barriers")
+
+
+def caption_facts_by_kind(caption: Caption, truth: Caption) -> dict[str, list[bool]]:
+    """Each fact a parsed caption states, true or not against the scene's truth (``truth`` lists every agent), by
+    kind (``CAPTION_FACT_KINDS``).
 
     Facts: the ego's speed (within 0.5 m/s; standing still is 0), the road layout, the safe action, each
     agent named (an agent of that class within 2 m of the stated distance, in the stated or a
-    neighbouring direction sector, moving or not as stated), each class count, traffic cones, barriers.
+    neighbouring direction sector, moving or not as stated), each class count (of a class either side
+    names), traffic cones, barriers.
     """
-    facts = [abs(caption.ego_speed - truth.ego_speed) <= CAPTION_SPEED_TOLERANCE, caption.layout == truth.layout,
-             caption.action == truth.action]
-    for item in caption.objects:
-        facts.append(any(
-            other.name == item.name and abs(other.distance - item.distance) <= CAPTION_DISTANCE_TOLERANCE
-            and _sector_gap(other.direction, item.direction) <= 1 and (other.speed > 0) == (item.speed > 0)
-            for other in truth.objects))
-    for name in sorted(set(caption.counts) | set(truth.counts)):
-        facts.append(caption.counts.get(name, 0) == truth.counts.get(name, 0))
-    facts += [caption.cones == truth.cones, caption.barriers == truth.barriers]
-    return facts
+    objects = [any(other.name == item.name and abs(other.distance - item.distance) <= CAPTION_DISTANCE_TOLERANCE
+                   and _sector_gap(other.direction, item.direction) <= 1 and (other.speed > 0) == (item.speed > 0)
+                   for other in truth.objects)
+               for item in caption.objects]
+    counts = [caption.counts.get(name, 0) == truth.counts.get(name, 0)
+              for name in sorted(set(caption.counts) | set(truth.counts))]
+    return {"ego_speed": [abs(caption.ego_speed - truth.ego_speed) <= CAPTION_SPEED_TOLERANCE],
+            "layout": [caption.layout == truth.layout], "action": [caption.action == truth.action],
+            "objects": objects, "counts": counts, "cones": [caption.cones == truth.cones],
+            "barriers": [caption.barriers == truth.barriers]}
+
+
+def caption_facts(caption: Caption, truth: Caption) -> list[bool]:
+    """The facts of :func:`caption_facts_by_kind`, in its order."""
+    return [fact for facts in caption_facts_by_kind(caption, truth).values() for fact in facts]
 
 
 def caption_scores(predictions: Sequence[str], references: Sequence[Caption]) -> dict[str, float]:
-    """``caption/parsed`` (%): captions that parse back to facts; ``caption/facts`` (%): stated facts that are true."""
+    """``caption/parsed`` (%): captions that parse back to facts; ``caption/facts`` (%): stated facts that are true;
+    ``caption/facts/<kind>`` (%): those of one kind (NaN where none was stated); ``caption/share/<kind>`` (%): the
+    kind's part of the facts."""
     _check_lengths(predictions, references)
     parsed = [parse_caption(p) for p in predictions]
-    facts = [fact for caption, truth in zip(parsed, references) if caption is not None
-             for fact in caption_facts(caption, truth)]
-    return {"caption/parsed": _percent([c is not None for c in parsed]), "caption/facts": _percent(facts)}
+    by_kind: dict[str, list[bool]] = {kind: [] for kind in CAPTION_FACT_KINDS}
+    for caption, truth in zip(parsed, references):
+        if caption is not None:
+            for kind, facts in caption_facts_by_kind(caption, truth).items():
+                by_kind[kind] += facts
+    every = [fact for facts in by_kind.values() for fact in facts]
+    scores = {"caption/parsed": _percent([c is not None for c in parsed]), "caption/facts": _percent(every)}
+    for kind, facts in by_kind.items():
+        scores[f"caption/facts/{kind}"] = _percent(facts)
+        scores[f"caption/share/{kind}"] = 100 * len(facts) / len(every) if every else math.nan
+    return scores
 
 
 TRAJECTORY_AGREEMENT_M = 0.05  # a text trajectory agrees with the plan when every waypoint is this close

@@ -328,7 +328,7 @@ def test_qa_accumulator_scores_each_task() -> None:
 
 
 def test_caption_facts_are_checked_against_every_agent() -> None:
-    from drivepi.model.metrics.qa import caption_facts, caption_scores
+    from drivepi.model.metrics.qa import CAPTION_FACT_KINDS, caption_facts, caption_scores
     from drivepi.model.world.dataengine import Caption, CaptionObject, format_caption
 
     truth = Caption(5.0, "straight", 0, (CaptionObject("car", 10.0, "ahead", 3.0), CaptionObject("pedestrian", 4.0, "left")),
@@ -339,6 +339,11 @@ def test_caption_facts_are_checked_against_every_agent() -> None:
     assert caption_facts(stated, truth) == [True, True, False, True, False, False, True, True, True]
     scores = caption_scores([format_caption(stated), "gibberish"], [truth, truth])
     assert scores["caption/parsed"] == 50.0 and scores["caption/facts"] == pytest.approx(100 * 6 / 9)
+    # by kind: the action is wrong, one of two named agents and one of two counts; the kinds' shares sum to 100.
+    assert scores["caption/facts/action"] == 0.0 and scores["caption/facts/objects"] == 50.0
+    assert scores["caption/facts/counts"] == 50.0 and scores["caption/facts/cones"] == 100.0
+    assert scores["caption/share/objects"] == pytest.approx(100 * 2 / 9)
+    assert sum(scores[f"caption/share/{kind}"] for kind in CAPTION_FACT_KINDS) == pytest.approx(100)
 
 
 def test_text_vs_head_agreement() -> None:

@@ -22,6 +22,7 @@ from drivepi.model.checkpoint import DEFAULT_DIR, build_model, load_model
 from drivepi.model.config import DrivePIConfig
 from drivepi.model.evaluate import EvalConfig, evaluate, format_tables, future_obstacles
 from drivepi.model.losses import total_loss
+from drivepi.model.metrics.qa import CAPTION_FACT_KINDS
 from drivepi.model.preprocess import preprocess
 from drivepi.model.tokenizer import load_tokenizer
 from drivepi.model.train import (
@@ -223,6 +224,9 @@ def test_evaluation_reports_the_three_tables(small_checkpoint):
     tables = format_tables(report)
     assert tables.count("\n|---:") == 4 and "RayIoU@2" in tables and "action acc." in tables and "agreement" in tables
     assert "mAVE by class (m/s): car " in tables and "Status accuracy by the asked voxel: free" in tables
+    # The caption's facts by kind (the untrained model's caption may not parse: then each is NaN).
+    assert "by kind (the kind's share of the facts): ego_speed " in tables
+    assert all(f"caption/facts/{kind}" in text and f"caption/share/{kind}" in text for kind in CAPTION_FACT_KINDS)
 
 
 def test_eval_command_writes_json(tmp_path, small_checkpoint):
