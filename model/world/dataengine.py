@@ -83,6 +83,31 @@ def sample_positions(labels: np.ndarray, rng: np.random.Generator, count: int, h
     return np.array(picks, dtype=np.int64).reshape(-1, 3)  # [count,3]
 
 
+def expected_status_accuracy(predicted: np.ndarray, labels: np.ndarray, count: int = 8, hard_free: float = 0.5) -> float:
+    """The share (%) of status questions a ``predicted`` grid answers right on average over the positions
+    :func:`sample_positions` draws from the truth ``labels`` — exactly, over every voxel, not from a few draws.
+
+    A status answer is right where the prediction is occupied as the truth is. Each occupied class present weighs
+    the same, and its voxels alike; a free voxel drawn next to something weighs the occupied voxels within two of
+    it (the proposals that reach it); one drawn anywhere is uniform. A tuning bench reads it rather than the eight
+    questions of a scene, whose noise (±2.5 points over 30 scenes) hides a completion rule's point.
+    """
+    from scipy import ndimage
+
+    occupied, answered = labels != FREE_LABEL, predicted != FREE_LABEL
+    if not occupied.any() or occupied.all():
+        raise ValueError("labels: a grid with both occupied and free voxels is needed to ask status questions")
+    num_occupied = count // 2
+    num_hard = int(round((count - num_occupied) * hard_free))
+    classes = np.unique(labels[occupied])
+    occupied_right = np.mean([answered[labels == label].mean() for label in classes])
+    near = ndimage.convolve(occupied.astype(np.int32), np.ones((5, 5, 5), np.int32), mode="constant") * ~occupied
+    free_near_right = (near * ~answered).sum() / near.sum()
+    free_right = (~answered[~occupied]).mean()
+    return 100.0 * (num_occupied * occupied_right + num_hard * free_near_right
+                    + (count - num_occupied - num_hard) * free_right) / count
+
+
 # ---------------------------------------------------------------------------------------------- captions
 
 

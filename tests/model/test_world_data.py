@@ -20,6 +20,7 @@ from drivepi.model.world.dataengine import (
     describe,
     describe_layout,
     describe_occupancy,
+    expected_status_accuracy,
     format_caption,
     format_contents,
     generate_qa,
@@ -100,6 +101,25 @@ def test_positions_are_balanced_between_occupied_and_free_and_across_classes(tru
     free = positions[values == FREE_LABEL]
     low = (free[:, 2] <= 8).mean()
     assert low > 0.4  # "free" is not just sky: many free positions sit next to things
+
+
+def test_expected_status_accuracy_is_the_mean_over_the_sampled_questions(truths):
+    from scipy import ndimage
+
+    labels = truths[0].labels
+    predicted = labels.copy()
+    rarest = min(np.unique(labels[labels != FREE_LABEL]), key=lambda c: (labels == c).sum())
+    predicted[labels == rarest] = FREE_LABEL  # a whole class missed: a class-balanced draw asks about it often
+    grown = ndimage.binary_dilation(labels != FREE_LABEL, iterations=1)
+    predicted[grown & (labels == FREE_LABEL)] = 0  # every free voxel next to something called occupied
+    expected = expected_status_accuracy(predicted, labels)
+    rng = np.random.default_rng(0)
+    draws = np.concatenate([sample_positions(labels, rng, 400) for _ in range(40)])
+    sampled = 100 * np.mean((predicted[tuple(draws.T)] != FREE_LABEL) == (labels[tuple(draws.T)] != FREE_LABEL))
+    assert abs(expected - sampled) < 1.5  # 16,000 draws: a standard error of about 0.3 points
+    assert expected_status_accuracy(labels, labels) == 100.0
+    with pytest.raises(ValueError, match="labels"):
+        expected_status_accuracy(labels, np.full_like(labels, FREE_LABEL))
 
 
 def test_caption_names_nearby_agents_with_their_state(truths):
