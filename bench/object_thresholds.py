@@ -40,7 +40,7 @@ from drivepi.model.world.dataengine import (
     generate_qa,
 )
 
-FILL_THRESHOLDS = (None, 0.3, 0.4, 0.5, 0.6, 0.7)
+FILL_THRESHOLDS = (None, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7)
 CAPTION_THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7)
 
 
