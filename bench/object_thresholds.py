@@ -5,7 +5,7 @@
 For each agent fill threshold (``config.agent_fill_threshold``; "none" leaves the occupancy as the occupancy
 head draws it; either way then filled behind and carved as the model's config says: ``DrivePI.completed_maps``,
 the route's own chain) it prints status and class accuracy at the data engine's asked voxels, as the answers read them,
-the status accuracy over every voxel it could ask (``dataengine.expected_status_accuracy``, without the draws' noise), with RayIoU, mAVE and mIoU of the
+the status and class accuracy over every voxel it could ask (``dataengine.expected_accuracy``, without the draws' noise), with RayIoU, mAVE and mIoU of the
 completed map (its filled voxels moving with their boxes). For each caption threshold
 (``config.object_threshold``: the score an agent needs to be named) it prints the caption facts about agents (the objects named and the per-class
 counts, ``metrics.qa.caption_facts_by_kind``) against the occupancy's connected groups, and the object head's recall
@@ -36,6 +36,7 @@ from drivepi.model.world.dataengine import (
     describe,
     describe_detections,
     describe_occupancy,
+    expected_class_accuracy,
     expected_status_accuracy,
     generate_qa,
 )
@@ -62,7 +63,8 @@ def main() -> None:
     model = load_model(args.model).eval()
     if not model.config.use_object_head:
         raise SystemExit(f"--model: {args.model} has no object head (use_object_head)")
-    status, expected, classes = defaultdict(list), defaultdict(list), defaultdict(list)
+    status, classes = defaultdict(list), defaultdict(list)
+    expected_status, expected_class = defaultdict(list), defaultdict(list)
     rays = {fill: RayIoUAccumulator() for fill in FILL_THRESHOLDS}
     voxels = {fill: VoxelIoUAccumulator() for fill in FILL_THRESHOLDS}
     facts, found = defaultdict(list), defaultdict(lambda: defaultdict(float))
@@ -79,7 +81,8 @@ def main() -> None:
                 grid, flow = labels[0].numpy(), moving[0].numpy()
                 rays[fill].update(grid, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
                 voxels[fill].update(grid, truth.labels)
-                expected[fill].append(expected_status_accuracy(grid, truth.labels))
+                expected_status[fill].append(expected_status_accuracy(grid, truth.labels))
+                expected_class[fill].append(expected_class_accuracy(grid, truth.labels))
                 for record in records:
                     (position,) = prompts.parse_positions(record["question"])
                     if record["task"] == "status":
@@ -95,12 +98,12 @@ def main() -> None:
                         for key in OBJECT_COUNTS:
                             found[threshold][key] += matches[key]
     print(f"{args.scenes} scenes of world seed {args.seed}\n")
-    print("| agent fill threshold | status % | expected status % | class % | RayIoU | mAVE | mIoU |\n"
-          "|---|---:|---:|---:|---:|---:|---:|")
+    print("| agent fill threshold | status % | expected status % | class % | expected class % | RayIoU | mAVE | mIoU |\n"
+          "|---|---:|---:|---:|---:|---:|---:|---:|")
     for fill in FILL_THRESHOLDS:
         ray, voxel = rays[fill].compute(), voxels[fill].compute()
-        print(f"| {fill or 'none'} | {100 * np.mean(status[fill]):.1f} | {np.mean(expected[fill]):.2f} "
-              f"| {100 * np.mean(classes[fill]):.1f} "
+        print(f"| {fill or 'none'} | {100 * np.mean(status[fill]):.1f} | {np.mean(expected_status[fill]):.2f} "
+              f"| {100 * np.mean(classes[fill]):.1f} | {np.mean(expected_class[fill]):.2f} "
               f"| {ray['RayIoU']:.1f} | {ray['mAVE']:.3f} | {voxel['mIoU']:.1f} |")
     print(f"\ncaption facts about agents from the occupancy's groups: {100 * np.mean(facts['groups']):.1f} %\n")
     print("| caption threshold | facts about agents % | recall % | precision % | counts exact % |\n|---|---:|---:|---:|---:|")

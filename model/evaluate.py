@@ -49,7 +49,13 @@ from .metrics.ray import RayIoUAccumulator
 from .metrics.voxel import VoxelIoUAccumulator
 from .preprocess import preprocess
 from .world import WorldConfig, generate_scene
-from .world.dataengine import QAConfig, describe, expected_status_accuracy, generate_qa
+from .world.dataengine import (
+    QAConfig,
+    describe,
+    expected_class_accuracy,
+    expected_status_accuracy,
+    generate_qa,
+)
 from .world.files import scene_seed
 from .world.groundtruth import GroundTruth
 
@@ -107,7 +113,7 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
     rays, voxels, planning, qa = RayIoUAccumulator(), VoxelIoUAccumulator(), PlanningAccumulator(), QAAccumulator()
     by_manoeuvre = {"turn": PlanningAccumulator(), "straight": PlanningAccumulator()}
     consistency: list[dict[str, float]] = []
-    expected_status: list[float] = []  # the map's status accuracy over every voxel the data engine could ask
+    expected: dict[str, list[float]] = {"status": [], "class": []}  # the map's, over every voxel the engine could ask
     agent_counts: dict[str, float] = {}  # agent_check's counts, summed over the scenes
     object_counts: dict[str, float] = {}  # object_matches' counts, with an object head
     # Status answers right or wrong by the asked voxel: free, or occupied with a LiDAR return within a voxel
@@ -121,7 +127,8 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         flow = heads.flow[0].float().cpu().numpy()
         rays.update(labels, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
         voxels.update(labels, truth.labels)
-        expected_status.append(expected_status_accuracy(labels, truth.labels, config.num_status))
+        expected["status"].append(expected_status_accuracy(labels, truth.labels, config.num_status))
+        expected["class"].append(expected_class_accuracy(labels, truth.labels, config.num_class))
         consistency.append(lidar_consistency(labels, scene.lidar_points, tuple(truth.lidar_origins[0])))
         agents = agent_check(labels, truth.boxes, [CLASSES[i] for i in truth.box_labels], scene.lidar_points)
         for key in AGENT_COUNTS:
@@ -162,7 +169,7 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
                                                     "mIoU", "IoU_geo")},
                       **{k: v for k, v in occupancy.items() if k.startswith("AVE/")},
                       **{f"lidar_{k}": float(np.mean([c[k] for c in consistency])) for k in ("recall", "violation")},
-                      "status_expected": float(np.mean(expected_status)),
+                      **{f"{task}_expected": float(np.mean(values)) for task, values in expected.items()},
                       **{f"agents_{k}": v for k, v in agent_percentages(agent_counts).items()},
                       **({f"objects_{k}": v for k, v in object_percentages(object_counts).items()} if object_counts else {})},
         "planning": {**planning.compute(), **{f"{name}/{key}": value for name, accumulator in by_manoeuvre.items()
@@ -262,8 +269,9 @@ def format_tables(report: dict[str, dict[str, float]]) -> str:
                 "of the questions)" for kind, label in zip(STATUS_KINDS, (
                     "free", "occupied with a LiDAR return within a voxel", "occupied beyond the returns (an object's "
                     "far side or inside)"))),
-            f"Status accuracy the map would score over every voxel the data engine could ask (each asked as often as "
-            f"it would be; the text answers say what the map says): {_cell(occ.get('status_expected'))} %",
+            f"Accuracy the map would score over every voxel the data engine could ask (each asked as often as it would "
+            f"be; the text answers say what the map says): status {_cell(occ.get('status_expected'))} %, class "
+            f"{_cell(occ.get('class_expected'))} %",
             "",
             "Action accuracy by true action (straight / left / right / stop): "
             + " / ".join(_cell(text.get(f"action/{name}")) for name in prompts.ACTION_NAMES),

@@ -83,29 +83,41 @@ def sample_positions(labels: np.ndarray, rng: np.random.Generator, count: int, h
     return np.array(picks, dtype=np.int64).reshape(-1, 3)  # [count,3]
 
 
-def expected_status_accuracy(predicted: np.ndarray, labels: np.ndarray, count: int = 8, hard_free: float = 0.5) -> float:
-    """The share (%) of status questions a ``predicted`` grid answers right on average over the positions
-    :func:`sample_positions` draws from the truth ``labels`` — exactly, over every voxel, not from a few draws.
+def expected_accuracy(right: np.ndarray, labels: np.ndarray, count: int = 8, hard_free: float = 0.5) -> float:
+    """The share (%) of questions answered right on average over the positions :func:`sample_positions` draws
+    from the truth ``labels``, given where an answer is ``right`` (bool, the grid's shape) — exactly, over every
+    voxel, not from a few draws.
 
-    A status answer is right where the prediction is occupied as the truth is. Each occupied class present weighs
-    the same, and its voxels alike; a free voxel drawn next to something weighs the occupied voxels within two of
-    it (the proposals that reach it); one drawn anywhere is uniform. A tuning bench reads it rather than the eight
-    questions of a scene, whose noise (±2.5 points over 30 scenes) hides a completion rule's point.
+    Each occupied class present weighs the same, and its voxels alike; a free voxel drawn next to something
+    weighs the occupied voxels within two of it (the proposals that reach it); one drawn anywhere is uniform.
+    A tuning bench reads it rather than the eight questions of a scene, whose noise (±2.5 points over 30
+    scenes) hides a completion rule's point.
     """
     from scipy import ndimage
 
-    occupied, answered = labels != FREE_LABEL, predicted != FREE_LABEL
+    occupied = labels != FREE_LABEL
     if not occupied.any() or occupied.all():
-        raise ValueError("labels: a grid with both occupied and free voxels is needed to ask status questions")
+        raise ValueError("labels: a grid with both occupied and free voxels is needed to ask about positions")
     num_occupied = count // 2
     num_hard = int(round((count - num_occupied) * hard_free))
-    classes = np.unique(labels[occupied])
-    occupied_right = np.mean([answered[labels == label].mean() for label in classes])
+    occupied_right = np.mean([right[labels == label].mean() for label in np.unique(labels[occupied])])
     near = ndimage.convolve(occupied.astype(np.int32), np.ones((5, 5, 5), np.int32), mode="constant") * ~occupied
-    free_near_right = (near * ~answered).sum() / near.sum()
-    free_right = (~answered[~occupied]).mean()
+    free_near_right = (near * right).sum() / near.sum()
+    free_right = right[~occupied].mean()
     return 100.0 * (num_occupied * occupied_right + num_hard * free_near_right
                     + (count - num_occupied - num_hard) * free_right) / count
+
+
+def expected_status_accuracy(predicted: np.ndarray, labels: np.ndarray, count: int = 8, hard_free: float = 0.5) -> float:
+    """:func:`expected_accuracy` of the status answers a ``predicted`` grid gives: right where it is occupied as
+    the truth is."""
+    return expected_accuracy((predicted != FREE_LABEL) == (labels != FREE_LABEL), labels, count, hard_free)
+
+
+def expected_class_accuracy(predicted: np.ndarray, labels: np.ndarray, count: int = 8, hard_free: float = 0.5) -> float:
+    """:func:`expected_accuracy` of the class answers a ``predicted`` grid gives: right where it names the truth's
+    label (``free`` included)."""
+    return expected_accuracy(predicted == labels, labels, count, hard_free)
 
 
 # ---------------------------------------------------------------------------------------------- captions

@@ -227,6 +227,7 @@ def test_evaluation_reports_the_three_tables(small_checkpoint):
     # The caption's facts by kind (the untrained model's caption may not parse: then each is NaN).
     assert "by kind (the kind's share of the facts): ego_speed " in tables
     assert 0.0 <= report["occupancy"]["status_expected"] <= 100.0 and "every voxel the data engine could ask" in tables
+    assert 0.0 <= report["occupancy"]["class_expected"] <= report["occupancy"]["status_expected"]
     assert all(f"caption/facts/{kind}" in text and f"caption/share/{kind}" in text for kind in CAPTION_FACT_KINDS)
 
 

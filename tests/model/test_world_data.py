@@ -20,6 +20,7 @@ from drivepi.model.world.dataengine import (
     describe,
     describe_layout,
     describe_occupancy,
+    expected_class_accuracy,
     expected_status_accuracy,
     format_caption,
     format_contents,
@@ -117,7 +118,10 @@ def test_expected_status_accuracy_is_the_mean_over_the_sampled_questions(truths)
     draws = np.concatenate([sample_positions(labels, rng, 400) for _ in range(40)])
     sampled = 100 * np.mean((predicted[tuple(draws.T)] != FREE_LABEL) == (labels[tuple(draws.T)] != FREE_LABEL))
     assert abs(expected - sampled) < 1.5  # 16,000 draws: a standard error of about 0.3 points
-    assert expected_status_accuracy(labels, labels) == 100.0
+    # A class answer must name the label: the grown voxels are called class 0, right only where that is the truth.
+    sampled_class = 100 * np.mean(predicted[tuple(draws.T)] == labels[tuple(draws.T)])
+    assert abs(expected_class_accuracy(predicted, labels) - sampled_class) < 1.5
+    assert expected_status_accuracy(labels, labels) == expected_class_accuracy(labels, labels) == 100.0
     with pytest.raises(ValueError, match="labels"):
         expected_status_accuracy(labels, np.full_like(labels, FREE_LABEL))
 
