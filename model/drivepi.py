@@ -90,6 +90,9 @@ from .projector import BEVDecoder, BEVSkip, SpatialProjector, VoxelFeatureProjec
 from .tokenizer import load_tokenizer
 
 MAX_KEPT_PLANS = 8  # plan seeds a prefix keeps plans for (requests may name any seed; the default is the common one)
+# Box columns beyond which a scene's agents read their velocities from both whole maps: the heads at each column
+# cost ~0.12 ms on one thread, the two maps ~250–370 ms (a weak fill threshold's boxes cover 2,000–5,000 columns).
+WHOLE_MAP_COLUMNS = 2000
 
 
 @dataclass
@@ -496,7 +499,8 @@ class DrivePI(PreTrainedModel):
         (a scene's kept inputs then answer every question with them); None without an object head. Their velocity
         is the head's own with ``config.object_velocity``, else the box's as the occupancy and flow heads draw it
         (``heads.agent_velocities``, from ``drawn`` labels and ``flow``, the dense heads' maps of ``inputs``
-        when the caller has them, else computed here); with ``config.track_agents``, a pedestrian's whose returns
+        when the caller has them, else computed here: at the boxes' columns alone, or as both whole maps where the
+        boxes cover more than ``WHOLE_MAP_COLUMNS``, whichever costs less); with ``config.track_agents``, a pedestrian's whose returns
         show a walk is its track's (``heads.track_velocities``)."""
         if "objects" not in self.heads:
             return None
@@ -508,6 +512,11 @@ class DrivePI(PreTrainedModel):
             with torch.no_grad():
                 found = head.decode(head(inputs), inputs)
                 if not self.config.object_velocity:
+                    if drawn is None or flow is None:
+                        grid = tuple(self.config.occupancy_grid[:2])
+                        columns = sum(len(box_columns(scene, threshold, grid)) for scene in found)
+                        if columns > WHOLE_MAP_COLUMNS:
+                            drawn, flow = self.drawn_maps(inputs)
                     velocities = (self._box_velocities(inputs, found, threshold) if drawn is None or flow is None
                                   else agent_velocities(drawn, flow, found, threshold))
                     found = torch.cat([found, velocities], dim=-1)

@@ -272,7 +272,7 @@ def test_a_served_text_forward_multiplies_by_the_merged_adapter_weight():
         torch.testing.assert_close(linear(x), torch.nn.functional.linear(x, linear.weight, linear.bias))  # off: the base
 
 
-def test_completed_agents_read_the_same_at_a_few_voxels_as_in_the_whole_map(scenes):
+def test_completed_agents_read_the_same_at_a_few_voxels_as_in_the_whole_map(scenes, monkeypatch):
     """With agent completion on, the status and class answers' voxels (read_voxels) say what the occupancy route's
     completed map says there, for every voxel of the agents the object head finds."""
     from drivepi.model.checkpoint import load_model
@@ -295,12 +295,16 @@ def test_completed_agents_read_the_same_at_a_few_voxels_as_in_the_whole_map(scen
     assert torch.equal(readout.label.to(torch.uint8), labels[index])
     assert torch.allclose(readout.flow, flow[index], atol=1e-5)
     assert (readout.probs[: len(picked)].argmax(dim=1) == readout.label[: len(picked)]).all()
-    # A new scene's agents, decoded with its prefill before any map is drawn, move as the whole maps say.
-    alone, drawn = (model.encode(preprocess(scenes[:2], model.config)) for _ in range(2))
-    model.dense_heads(drawn)  # its agents decoded with its whole maps
-    assert torch.allclose(model.objects(alone), model.objects(drawn), atol=1e-5)
-    alone = model.objects(alone)
-    assert (alone[..., 9:].abs().sum(dim=-1) > 0).any()  # some box moves
+    # A new scene's agents, decoded with its prefill before any map is drawn, move as the whole maps say: both
+    # when the heads run at the boxes' columns alone and when so many boxes make both whole maps the cheaper way.
+    from drivepi.model import drivepi as network
+
+    for whole_map_columns in (10**9, 0):
+        monkeypatch.setattr(network, "WHOLE_MAP_COLUMNS", whole_map_columns)
+        alone, drawn = (model.encode(preprocess(scenes[:2], model.config)) for _ in range(2))
+        model.dense_heads(drawn)  # its agents decoded with its whole maps
+        assert torch.allclose(model.objects(alone), model.objects(drawn), atol=1e-5)
+        assert (model.objects(alone)[..., 9:].abs().sum(dim=-1) > 0).any()  # some box moves
 
 
 def _assert_voxels_read_as_the_map(model, prefix, labels: torch.Tensor, flow: torch.Tensor, changed: torch.Tensor):
