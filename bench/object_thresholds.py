@@ -5,7 +5,7 @@
 For each agent fill threshold (``config.agent_fill_threshold``; "none" leaves the occupancy as the occupancy
 head draws it; either way then filled behind and carved as the model's config says: ``DrivePI.completed_maps``,
 the route's own chain) it prints status and class accuracy at the data engine's asked voxels, as the answers read them,
-the status and class accuracy over every voxel it could ask (``dataengine.expected_accuracy``, without the draws' noise), with RayIoU, mAVE and mIoU of the
+the status and class accuracy over every voxel it could ask (``dataengine.position_weights``, without the draws' noise), with RayIoU, mAVE and mIoU of the
 completed map (its filled voxels moving with their boxes). For each caption threshold
 (``config.object_threshold``: the score an agent needs to be named) it prints the caption facts about agents (the objects named and the per-class
 counts, ``metrics.qa.caption_facts_by_kind``) against the occupancy's connected groups, and the object head's recall
@@ -39,6 +39,7 @@ from drivepi.model.world.dataengine import (
     expected_class_accuracy,
     expected_status_accuracy,
     generate_qa,
+    position_weights,
 )
 
 FILL_THRESHOLDS = (None, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7)
@@ -76,13 +77,14 @@ def main() -> None:
             records = [r for r in generate_qa(truth, np.random.default_rng(seed), QAConfig(num_status=8, num_class=8))
                        if r["task"] in ("status", "class")]
             everyone = describe(truth, radius=CAPTION_TRUTH_RADIUS, max_objects=len(truth.boxes))
+            weights = position_weights(truth.labels)  # the truth's alone: one for every threshold
             for fill in FILL_THRESHOLDS:
                 labels, moving = model.completed_maps(inputs, drawn, flow_all, fill)  # the route's, at this threshold
                 grid, flow = labels[0].numpy(), moving[0].numpy()
                 rays[fill].update(grid, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
                 voxels[fill].update(grid, truth.labels)
-                expected_status[fill].append(expected_status_accuracy(grid, truth.labels))
-                expected_class[fill].append(expected_class_accuracy(grid, truth.labels))
+                expected_status[fill].append(expected_status_accuracy(grid, truth.labels, weights))
+                expected_class[fill].append(expected_class_accuracy(grid, truth.labels, weights))
                 for record in records:
                     (position,) = prompts.parse_positions(record["question"])
                     if record["task"] == "status":

@@ -55,6 +55,7 @@ from .world.dataengine import (
     expected_class_accuracy,
     expected_status_accuracy,
     generate_qa,
+    position_weights,
 )
 from .world.files import scene_seed
 from .world.groundtruth import GroundTruth
@@ -127,8 +128,9 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         flow = heads.flow[0].float().cpu().numpy()
         rays.update(labels, truth.labels, origins=truth.lidar_origins, pred_flow=flow, gt_flow=truth.flow)
         voxels.update(labels, truth.labels)
-        expected["status"].append(expected_status_accuracy(labels, truth.labels, config.num_status))
-        expected["class"].append(expected_class_accuracy(labels, truth.labels, config.num_class))
+        weights = {count: position_weights(truth.labels, count) for count in {config.num_status, config.num_class}}
+        expected["status"].append(expected_status_accuracy(labels, truth.labels, weights[config.num_status]))
+        expected["class"].append(expected_class_accuracy(labels, truth.labels, weights[config.num_class]))
         consistency.append(lidar_consistency(labels, scene.lidar_points, tuple(truth.lidar_origins[0])))
         agents = agent_check(labels, truth.boxes, [CLASSES[i] for i in truth.box_labels], scene.lidar_points)
         for key in AGENT_COUNTS:

@@ -83,15 +83,15 @@ def sample_positions(labels: np.ndarray, rng: np.random.Generator, count: int, h
     return np.array(picks, dtype=np.int64).reshape(-1, 3)  # [count,3]
 
 
-def expected_accuracy(right: np.ndarray, labels: np.ndarray, count: int = 8, hard_free: float = 0.5) -> float:
-    """The share (%) of questions answered right on average over the positions :func:`sample_positions` draws
-    from the truth ``labels``, given where an answer is ``right`` (bool, the grid's shape) — exactly, over every
-    voxel, not from a few draws.
+def position_weights(labels: np.ndarray, count: int = 8, hard_free: float = 0.5) -> np.ndarray:
+    """float64 [X, Y, Z] summing to 1: how often :func:`sample_positions` asks about each voxel of the truth
+    ``labels`` — exactly, over every voxel, not from a few draws. It depends on the truth alone, so a scene's
+    weights serve every prediction scored on it (:func:`expected_status_accuracy`, :func:`expected_class_accuracy`).
 
     Each occupied class present weighs the same, and its voxels alike; a free voxel drawn next to something
     weighs the occupied voxels within two of it (the proposals that reach it); one drawn anywhere is uniform.
-    A tuning bench reads it rather than the eight questions of a scene, whose noise (±2.5 points over 30
-    scenes) hides a completion rule's point.
+    A tuning bench reads these averages rather than the eight questions of a scene, whose noise (±2.5 points
+    over 30 scenes) hides a completion rule's point.
     """
     from scipy import ndimage
 
@@ -100,24 +100,27 @@ def expected_accuracy(right: np.ndarray, labels: np.ndarray, count: int = 8, har
         raise ValueError("labels: a grid with both occupied and free voxels is needed to ask about positions")
     num_occupied = count // 2
     num_hard = int(round((count - num_occupied) * hard_free))
-    occupied_right = np.mean([right[labels == label].mean() for label in np.unique(labels[occupied])])
+    weights = np.zeros(labels.shape)
+    classes = np.unique(labels[occupied])
+    for label in classes:
+        members = labels == label
+        weights[members] = num_occupied / (count * len(classes) * members.sum())
     near = ndimage.convolve(occupied.astype(np.int32), np.ones((5, 5, 5), np.int32), mode="constant") * ~occupied
-    free_near_right = (near * right).sum() / near.sum()
-    free_right = right[~occupied].mean()
-    return 100.0 * (num_occupied * occupied_right + num_hard * free_near_right
-                    + (count - num_occupied - num_hard) * free_right) / count
+    weights += num_hard / count * near / near.sum()
+    weights[~occupied] += (count - num_occupied - num_hard) / (count * (~occupied).sum())
+    return weights
 
 
-def expected_status_accuracy(predicted: np.ndarray, labels: np.ndarray, count: int = 8, hard_free: float = 0.5) -> float:
-    """:func:`expected_accuracy` of the status answers a ``predicted`` grid gives: right where it is occupied as
-    the truth is."""
-    return expected_accuracy((predicted != FREE_LABEL) == (labels != FREE_LABEL), labels, count, hard_free)
+def expected_status_accuracy(predicted: np.ndarray, labels: np.ndarray, weights: np.ndarray) -> float:
+    """The share (%) of status questions a ``predicted`` grid answers right on average over the positions asked
+    about the truth ``labels`` (``weights``, :func:`position_weights`): right where it is occupied as the truth is."""
+    return 100.0 * float(weights[(predicted != FREE_LABEL) == (labels != FREE_LABEL)].sum())
 
 
-def expected_class_accuracy(predicted: np.ndarray, labels: np.ndarray, count: int = 8, hard_free: float = 0.5) -> float:
-    """:func:`expected_accuracy` of the class answers a ``predicted`` grid gives: right where it names the truth's
-    label (``free`` included)."""
-    return expected_accuracy(predicted == labels, labels, count, hard_free)
+def expected_class_accuracy(predicted: np.ndarray, labels: np.ndarray, weights: np.ndarray) -> float:
+    """As :func:`expected_status_accuracy` for the class answers: right where the grid names the truth's label
+    (``free`` included)."""
+    return 100.0 * float(weights[predicted == labels].sum())
 
 
 # ---------------------------------------------------------------------------------------------- captions

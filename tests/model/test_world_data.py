@@ -26,6 +26,7 @@ from drivepi.model.world.dataengine import (
     format_contents,
     generate_qa,
     parse_caption,
+    position_weights,
     sample_positions,
 )
 from drivepi.model.world.files import (
@@ -113,17 +114,20 @@ def test_expected_status_accuracy_is_the_mean_over_the_sampled_questions(truths)
     predicted[labels == rarest] = FREE_LABEL  # a whole class missed: a class-balanced draw asks about it often
     grown = ndimage.binary_dilation(labels != FREE_LABEL, iterations=1)
     predicted[grown & (labels == FREE_LABEL)] = 0  # every free voxel next to something called occupied
-    expected = expected_status_accuracy(predicted, labels)
+    weights = position_weights(labels)
+    assert weights.sum() == pytest.approx(1.0)
+    expected = expected_status_accuracy(predicted, labels, weights)
     rng = np.random.default_rng(0)
     draws = np.concatenate([sample_positions(labels, rng, 400) for _ in range(40)])
     sampled = 100 * np.mean((predicted[tuple(draws.T)] != FREE_LABEL) == (labels[tuple(draws.T)] != FREE_LABEL))
     assert abs(expected - sampled) < 1.5  # 16,000 draws: a standard error of about 0.3 points
     # A class answer must name the label: the grown voxels are called class 0, right only where that is the truth.
     sampled_class = 100 * np.mean(predicted[tuple(draws.T)] == labels[tuple(draws.T)])
-    assert abs(expected_class_accuracy(predicted, labels) - sampled_class) < 1.5
-    assert expected_status_accuracy(labels, labels) == expected_class_accuracy(labels, labels) == 100.0
+    assert abs(expected_class_accuracy(predicted, labels, weights) - sampled_class) < 1.5
+    assert expected_status_accuracy(labels, labels, weights) == pytest.approx(100.0)
+    assert expected_class_accuracy(labels, labels, weights) == pytest.approx(100.0)
     with pytest.raises(ValueError, match="labels"):
-        expected_status_accuracy(labels, np.full_like(labels, FREE_LABEL))
+        position_weights(np.full_like(labels, FREE_LABEL))
 
 
 def test_caption_names_nearby_agents_with_their_state(truths):
