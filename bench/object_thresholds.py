@@ -40,6 +40,7 @@ from drivepi.model.world.dataengine import (
     expected_status_accuracy,
     generate_qa,
     position_weights,
+    seen_agents,
 )
 
 FILL_THRESHOLDS = (None, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7)
@@ -76,7 +77,8 @@ def main() -> None:
             agents = model.agents(inputs, drawn, flow_all)
             records = [r for r in generate_qa(truth, np.random.default_rng(seed), QAConfig(num_status=8, num_class=8))
                        if r["task"] in ("status", "class")]
-            everyone = describe(truth, radius=CAPTION_TRUTH_RADIUS, max_objects=len(truth.boxes))
+            seen = seen_agents(truth)
+            seen_truth = describe(truth, radius=CAPTION_TRUTH_RADIUS, max_objects=len(truth.boxes))
             weights = position_weights(truth.labels)  # the truth's alone: one for every threshold
             for fill in FILL_THRESHOLDS:
                 labels, moving = model.completed_maps(inputs, drawn, flow_all, fill)  # the route's, at this threshold
@@ -92,11 +94,11 @@ def main() -> None:
                     else:
                         classes[fill].append(int(grid[position]) == prompts.parse_class(record["answer"]).label)
                 if fill is None:
-                    facts["groups"] += agent_facts(*describe_occupancy(grid, flow)[:2], everyone)
+                    facts["groups"] += agent_facts(*describe_occupancy(grid, flow)[:2], seen_truth)
                     for threshold in CAPTION_THRESHOLDS:
                         named = describe_detections(agents[0].numpy(), grid, threshold)
-                        facts[threshold] += agent_facts(*named[:2], everyone)
-                        matches = object_matches(agents[0].numpy(), truth.boxes, truth.box_labels, threshold)
+                        facts[threshold] += agent_facts(*named[:2], seen_truth)
+                        matches = object_matches(agents[0].numpy(), truth.boxes[seen], truth.box_labels[seen], threshold)
                         for key in OBJECT_COUNTS:
                             found[threshold][key] += matches[key]
     print(f"{args.scenes} scenes of world seed {args.seed}\n")

@@ -217,7 +217,7 @@ def run_frame_check(model, frame: str) -> None:
 
     from .evaluate import object_threshold
     from .metrics.consistency import lidar_consistency
-    from .metrics.objects import agent_check, object_matches, object_percentages
+    from .metrics.objects import agent_check, in_boxes, object_matches, object_percentages
     from .preprocess import preprocess
 
     try:
@@ -238,13 +238,14 @@ def run_frame_check(model, frame: str) -> None:
               f"{agents['named']:.1f} % of those named right; {agents['phantoms']:.1f} % of the "
               f"{int(agents['agents_drawn'])} agents the occupancy draws stand where no agent is annotated")
         objects = model.objects(prefix)
-        if objects is not None:
-            agent = [i for i, name in enumerate(names) if name in MOVABLE_CLASSES]
+        if objects is not None:  # against the agents the LiDAR hits, as the world's captions and nuScenes' benchmark
+            hit = in_boxes(scene.lidar_points[:, :3], np.asarray(boxes, dtype=np.float64)[:, :7]).any(axis=1)
+            agent = [i for i, name in enumerate(names) if name in MOVABLE_CLASSES and hit[i]]
             found = object_percentages(object_matches(
                 objects[0].float().cpu().numpy(), np.asarray(boxes)[agent],
                 np.array([MOVABLE_CLASSES.index(names[i]) for i in agent]), object_threshold(model.config)))
-            print(f"the object head: {found['recall']:.1f} % of the {len(agent)} annotated agents found (a centre of "
-                  f"their class within 2 m), {found['precision']:.1f} % of its centres on one")
+            print(f"the object head: {found['recall']:.1f} % of the {len(agent)} annotated agents with a LiDAR return "
+                  f"found (a centre of their class within 2 m), {found['precision']:.1f} % of its centres on one")
 
 
 def run_eval(args: argparse.Namespace) -> None:

@@ -56,6 +56,7 @@ from .world.dataengine import (
     expected_status_accuracy,
     generate_qa,
     position_weights,
+    seen_agents,
 )
 from .world.files import scene_seed
 from .world.groundtruth import GroundTruth
@@ -135,9 +136,9 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
         agents = agent_check(labels, truth.boxes, [CLASSES[i] for i in truth.box_labels], scene.lidar_points)
         for key in AGENT_COUNTS:
             agent_counts[key] = agent_counts.get(key, 0.0) + agents[key]
-        objects = model.objects(prefix)
+        objects, seen = model.objects(prefix), seen_agents(truth)
         if objects is not None:
-            found = object_matches(objects[0].float().cpu().numpy(), truth.boxes, truth.box_labels,
+            found = object_matches(objects[0].float().cpu().numpy(), truth.boxes[seen], truth.box_labels[seen],
                                    object_threshold(model.config))
             for key in OBJECT_COUNTS:
                 object_counts[key] = object_counts.get(key, 0.0) + found[key]
@@ -148,11 +149,11 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
             qa_config = QAConfig(num_status=config.num_status, num_class=config.num_class)
             records = [r for r in generate_qa(truth, np.random.default_rng(seed), qa_config) if r["task"] in TEXT_TASKS]
             heads_say = head_answers(model, prefix, heads.trajectory[0, 0], records)
-            everyone = describe(truth, radius=CAPTION_TRUTH_RADIUS, max_objects=len(truth.boxes))
+            seen_truth = describe(truth, radius=CAPTION_TRUTH_RADIUS, max_objects=len(truth.boxes))
             near = near_returns(scene.lidar_points)
             for record, head in zip(records, heads_say):
                 answer = model.generate(prefix, record["question"], params).text
-                reference = everyone if record["task"] == "caption" else record["answer"]
+                reference = seen_truth if record["task"] == "caption" else record["answer"]
                 qa.update(record["task"], answer, reference, head)
                 if record["task"] == "status":
                     (position,) = prompts.parse_positions(record["question"])

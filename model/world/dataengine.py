@@ -161,22 +161,35 @@ def _direction(x: float, y: float) -> str:
     return DIRECTIONS[sector]
 
 
+def seen_agents(truth: GroundTruth) -> np.ndarray:
+    """bool [M]: the agents the newest LiDAR sweep hits (``truth.box_returns`` ≥ 1), the ones a caption tells of.
+
+    As nuScenes' detection benchmark drops the annotations without a LiDAR (or radar) point: an agent hidden
+    behind others leaves no trace in the frame, so no model can count it. On 24 tuning-world scenes 32 % of the agents had
+    no return in the newest sweep, and even counting exactly every agent it hits would have matched the count
+    of every agent in only 48 % of the classes."""
+    return truth.box_returns >= 1
+
+
 def describe(truth: GroundTruth, radius: float = 30.0, max_objects: int = 8) -> Caption:
-    """The caption's content: ego state, road, action, the nearest agents, counts per class."""
-    centres = truth.boxes[:, :2].astype(np.float64)
+    """The caption's content: ego state, road, action, and of the agents the LiDAR sees (:func:`seen_agents`)
+    the nearest ones and the counts per class."""
+    seen = seen_agents(truth)
+    boxes, box_labels = truth.boxes[seen].astype(np.float64), truth.box_labels[seen]
+    centres = boxes[:, :2]
     distance = np.linalg.norm(centres, axis=1)
-    speed = np.linalg.norm(truth.boxes[:, 7:9].astype(np.float64), axis=1)
+    speed = np.linalg.norm(boxes[:, 7:9], axis=1)
     order = [index for index in np.argsort(distance, kind="stable") if distance[index] <= radius][:max_objects]
     objects = tuple(
         CaptionObject(
-            name=CLASSES[truth.box_labels[index]],
+            name=CLASSES[box_labels[index]],
             distance=round(float(distance[index]), 1),
             direction=_direction(*centres[index]),
             speed=_speed(speed[index]),
         )
         for index in order
     )
-    counts = {name: int((truth.box_labels == label).sum()) for label, name in enumerate(MOVABLE_CLASSES)}
+    counts = {name: int((box_labels == label).sum()) for label, name in enumerate(MOVABLE_CLASSES)}
     return Caption(
         ego_speed=_speed(np.linalg.norm(truth.ego_velocity)),
         layout=truth.layout,

@@ -30,9 +30,9 @@ def generate_scene(seed: int, config: WorldConfig = WorldConfig(), name: str | N
     ego = world.ego
     if config.with_lidar:
         scan = cast_lidar(world, config.lidar, sensor_rng)
-        points, origins = scan.points, scan.origins
+        points, origins, hits = scan.points, scan.origins, scan.newest_hits(len(world.boxes))
     else:
-        points = None
+        points, hits = None, np.zeros(len(world.boxes), dtype=np.int64)
         origins = np.zeros((0, 3), dtype=np.float32)
     cameras = render_cameras(world, config.cameras) if config.with_cameras else []
     status = Ego(
@@ -42,5 +42,5 @@ def generate_scene(seed: int, config: WorldConfig = WorldConfig(), name: str | N
         command=ego.command,
     )
     scene = Scene(lidar_points=points, cameras=cameras, ego=status)
-    truth = build_ground_truth(world, name or f"seed_{seed}", seed, origins)
+    truth = build_ground_truth(world, name or f"seed_{seed}", seed, origins, hits)
     return scene, truth

@@ -32,7 +32,8 @@ class GroundTruth:
     ``labels`` uint8 [200,200,16] (free = 16), ``flow`` float32 [200,200,16,2] (vx, vy m/s),
     ``trajectory`` float32 [6,2] cumulative waypoints at 0.5 s steps, ``command`` (wire.COMMANDS),
     ``action`` (index into prompts.ACTIONS), ``boxes`` float32 [M,9] (x, y, z, l, w, h, yaw, vx, vy) of
-    the agents whose centre lies in the grid with ``box_labels`` uint8 [M], ``lidar_origins`` float32
+    the agents whose centre lies in the grid with ``box_labels`` uint8 [M] and ``box_returns`` uint16 [M] (the
+    newest LiDAR sweep's returns on each, as nuScenes annotations' ``num_lidar_pts``), ``lidar_origins`` float32
     [S,3] (newest sweep first), ``ego_velocity`` float32 [2] and the road ``layout``.
 
     Example::
@@ -52,6 +53,7 @@ class GroundTruth:
     action: int
     boxes: np.ndarray
     box_labels: np.ndarray
+    box_returns: np.ndarray
     lidar_origins: np.ndarray
     ego_velocity: np.ndarray
 
@@ -106,9 +108,10 @@ def voxelize(world: World) -> tuple[np.ndarray, np.ndarray]:
     return labels, flow
 
 
-def build_ground_truth(world: World, name: str, seed: int, lidar_origins: np.ndarray) -> GroundTruth:
+def build_ground_truth(world: World, name: str, seed: int, lidar_origins: np.ndarray, box_hits: np.ndarray) -> GroundTruth:
+    """The truth of ``world``; ``box_hits`` [len(world.boxes)] counts the newest sweep's returns on each box."""
     labels, flow = voxelize(world)
-    agents = world.agents
+    agents, agent_hits = world.agents, np.asarray(box_hits)[world.num_static:]
     low, high = np.array(RANGE_MIN), np.array(RANGE_MIN) + VOXEL_SIZE * np.array(GRID_SHAPE)
     in_grid = ((agents.centers >= low) & (agents.centers < high)).all(axis=1)
     agents = agents.select(in_grid)
@@ -125,6 +128,7 @@ def build_ground_truth(world: World, name: str, seed: int, lidar_origins: np.nda
         action=ego.action,
         boxes=table.astype(np.float32),
         box_labels=agents.labels.astype(np.uint8),
+        box_returns=np.minimum(agent_hits[in_grid], np.iinfo(np.uint16).max).astype(np.uint16),
         lidar_origins=np.asarray(lidar_origins, dtype=np.float32).reshape(-1, 3),  # [S,3]
         ego_velocity=np.array([ego.speed, 0.0], dtype=np.float32),
     )
@@ -140,6 +144,9 @@ def save_ground_truth(path: str | Path, truth: GroundTruth) -> None:
 def load_ground_truth(path: str | Path) -> GroundTruth:
     """Read a file written by :func:`save_ground_truth`; refuses pickled content."""
     with np.load(path, allow_pickle=False) as data:
+        missing = [item.name for item in fields(GroundTruth) if item.name not in data]
+        if missing:
+            raise ValueError(f"{path}: no {', '.join(missing)} (written by an older drivepi: generate the scenes again)")
         values = {item.name: data[item.name] for item in fields(GroundTruth)}
     for key in ("name", "layout", "command"):
         values[key] = str(values[key])

@@ -21,12 +21,19 @@ PAINT_REFLECTIVITY = 60.0
 
 @dataclass
 class LidarScan:
-    """``points`` [P,5] float32 (x, y, z, intensity, time_lag), the class each point hit ``labels`` [P]
+    """``points`` [P,5] float32 (x, y, z, intensity, time_lag), the class each point hit ``labels`` [P], the
+    world box it hit ``targets`` int64 [P] (an index into ``World.boxes``; ``raycast.GROUND`` for the ground)
     and the sensor ``origins`` [S,3] of the sweeps (newest first), all in the ego frame at t = 0."""
 
     points: np.ndarray
     labels: np.ndarray
+    targets: np.ndarray
     origins: np.ndarray
+
+    def newest_hits(self, num_boxes: int) -> np.ndarray:
+        """int64 [num_boxes]: the newest sweep's returns on each world box (nuScenes' ``num_lidar_pts``)."""
+        newest = (self.points[:, 4] == 0) & (self.targets >= 0)
+        return np.bincount(self.targets[newest], minlength=num_boxes)
 
 
 def _cull(boxes: Boxes, origin: np.ndarray, azimuth0: float, num_columns: int, elevations: np.ndarray,
@@ -96,7 +103,7 @@ def _sweep(world: World, config: LidarConfig, rng: np.random.Generator, lag: flo
     incidence = np.abs((normal * direction).sum(axis=1))
     intensity = reflectivity * (0.35 + 0.65 * incidence) * rng.lognormal(0.0, 0.3, len(target))
     columns = [xyz.astype(np.float32), np.clip(intensity, 0, 255)[:, None], np.full((len(target), 1), lag)]
-    return np.concatenate(columns, axis=1).astype(np.float32), labels, origin
+    return np.concatenate(columns, axis=1).astype(np.float32), labels, target, origin
 
 
 def cast_lidar(world: World, config: LidarConfig, rng: np.random.Generator) -> LidarScan:
@@ -107,6 +114,7 @@ def cast_lidar(world: World, config: LidarConfig, rng: np.random.Generator) -> L
     ]
     points = np.concatenate([sweep[0] for sweep in sweeps])
     labels = np.concatenate([sweep[1] for sweep in sweeps])
-    origins = np.stack([sweep[2] for sweep in sweeps]).astype(np.float32)
-    return LidarScan(points, labels, origins)
+    targets = np.concatenate([sweep[2] for sweep in sweeps])
+    origins = np.stack([sweep[3] for sweep in sweeps]).astype(np.float32)
+    return LidarScan(points, labels, targets, origins)
 

@@ -75,7 +75,7 @@ def test_eval_checks_a_real_frame_against_its_own_lidar(model, capsys):
     assert 50.0 < recall <= 100.0 and 0.0 <= violation < 20.0, line
     # The frame's annotated boxes are checked too: the 12 agents with ≥ 5 returns in the grid.
     assert "% of 12 found" in line and "stand where no agent is annotated" in line, line
-    if model.config.use_object_head:  # and the object head's centres against all of the frame's agents
-        assert "the object head: " in line and "annotated agents found" in line, line
+    if model.config.use_object_head:  # and the object head's centres against the 40 agents the LiDAR hits
+        assert "the object head: " in line and "of the 40 annotated agents with a LiDAR return found" in line, line
     with pytest.raises(SystemExit, match="--frame"):
         run_frame_check(model, str(NUSCENES_SAMPLE / "no-such-frame.json"))

@@ -130,11 +130,32 @@ def test_occlusion_hides_what_is_behind_a_wall():
     # A bus right beside the ego blocks the beams that would reach the cars behind it.
     config = WorldConfig(extra_agents=(AgentSpec("bus", x=1.5, y=5.0, size=(12.0, 2.9, 3.4)),
                                        AgentSpec("car", x=1.5, y=12.0)), with_cameras=False)
-    scene, _ = generate_scene(11, config)
+    scene, truth = generate_scene(11, config)
     newest = scene.lidar_points[scene.lidar_points[:, 4] == 0]
     behind = (np.abs(newest[:, 0] - 1.5) < 2.0) & (newest[:, 1] > 10.5) & (newest[:, 1] < 13.5) & (newest[:, 2] > 0.3)
     facing = (np.abs(newest[:, 0] - 1.5) < 5.0) & (np.abs(newest[:, 1] - 3.55) < 0.2)
     assert facing.sum() > 100 and behind.sum() == 0
+    # The truth's count of returns (nuScenes' num_lidar_pts) says so too: the bus is hit, the car is not.
+    (bus,) = np.flatnonzero(np.hypot(truth.boxes[:, 0] - 1.5, truth.boxes[:, 1] - 5.0) < 0.01)
+    (car,) = np.flatnonzero(np.hypot(truth.boxes[:, 0] - 1.5, truth.boxes[:, 1] - 12.0) < 0.01)
+    assert truth.box_returns[bus] >= facing.sum() and truth.box_returns[car] == 0
+
+
+def test_box_returns_are_the_newest_sweeps_returns_on_each_agent(scenes):
+    for scene, truth in scenes.values():
+        newest = scene.lidar_points[scene.lidar_points[:, 4] == 0, :3].astype(np.float64)
+        boxes = truth.boxes.astype(np.float64)
+        offset = newest[None] - boxes[:, None, :3]
+        cos, sin = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
+        along, across = offset[..., 0] * cos + offset[..., 1] * sin, -offset[..., 0] * sin + offset[..., 1] * cos
+
+        def inside(margin: float) -> np.ndarray:  # returns within each box grown by margin (m), [M]
+            return ((np.abs(along) <= boxes[:, 3:4] / 2 + margin) & (np.abs(across) <= boxes[:, 4:5] / 2 + margin)
+                    & (np.abs(offset[..., 2]) <= boxes[:, 5:6] / 2 + margin)).sum(axis=1)
+
+        # A return lies on its box's surface, give or take the range noise; a box without returns holds none.
+        assert (inside(-0.1) <= truth.box_returns).all() and (truth.box_returns <= inside(0.15)).all()
+        assert (truth.box_returns == 0).any() and (truth.box_returns > 0).mean() > 0.5
 
 
 def test_older_sweeps_see_moving_agents_where_they_were():

@@ -28,6 +28,7 @@ from drivepi.model.world.dataengine import (
     parse_caption,
     position_weights,
     sample_positions,
+    seen_agents,
 )
 from drivepi.model.world.files import (
     add_world_arguments,
@@ -136,7 +137,11 @@ def test_caption_names_nearby_agents_with_their_state(truths):
     text = format_caption(caption)
     assert text.startswith("The ego car is ")
     assert caption.objects and all(item.distance <= 30 for item in caption.objects)
-    assert sum(caption.counts.values()) == len(truth.boxes)
+    seen = seen_agents(truth)
+    assert 0 < seen.sum() < len(truth.boxes)  # this scene hides some agents from the LiDAR
+    assert sum(caption.counts.values()) == seen.sum()  # the caption tells of the agents the LiDAR sees
+    seen_distances = np.hypot(truth.boxes[seen, 0], truth.boxes[seen, 1])
+    assert all(np.abs(seen_distances - item.distance).min() <= 0.05 for item in caption.objects)
     assert ("moving at" in text or "walking at" in text) and ("parked" in text or "standing" in text)
     assert parse_caption("not a caption") is None
 
