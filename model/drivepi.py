@@ -512,12 +512,13 @@ class DrivePI(PreTrainedModel):
             with torch.no_grad():
                 found = head.decode(head(inputs), inputs)
                 if not self.config.object_velocity:
+                    columns = None
                     if drawn is None or flow is None:
                         grid = tuple(self.config.occupancy_grid[:2])
-                        columns = sum(len(box_columns(scene, threshold, grid)) for scene in found)
-                        if columns > WHOLE_MAP_COLUMNS:
+                        columns = [box_columns(scene, threshold, grid).to(found.device) for scene in found]
+                        if sum(map(len, columns)) > WHOLE_MAP_COLUMNS:
                             drawn, flow = self.drawn_maps(inputs)
-                    velocities = (self._box_velocities(inputs, found, threshold) if drawn is None or flow is None
+                    velocities = (self._box_velocities(inputs, found, threshold, columns) if drawn is None or flow is None
                                   else agent_velocities(drawn, flow, found, threshold))
                     found = torch.cat([found, velocities], dim=-1)
                 if inputs.motion_counts is not None:  # config.track_agents
@@ -525,15 +526,16 @@ class DrivePI(PreTrainedModel):
             inputs.agents = found
         return inputs.agents
 
-    def _box_velocities(self, inputs: HeadInputs, agents: torch.Tensor, threshold: float) -> torch.Tensor:
+    def _box_velocities(self, inputs: HeadInputs, agents: torch.Tensor, threshold: float,
+                        scene_columns: list[torch.Tensor]) -> torch.Tensor:
         """:func:`heads.agent_velocities` without the whole maps: the occupancy and flow heads run only at the
-        voxel columns the boxes scoring ``threshold`` or more may cover (a few hundred of the grid's 40 000), so a
-        new scene's prefill decodes its agents in tens of milliseconds instead of drawing both maps."""
+        voxel columns ``scene_columns`` (per scene, :func:`heads.box_columns`) the boxes scoring ``threshold`` or
+        more may cover (a few hundred of the grid's 40 000), so a new scene's prefill decodes its agents in tens of
+        milliseconds instead of drawing both maps."""
         occupancy, flow_head = self.heads["occupancy"], self.heads["flow"]
         grid = tuple(self.config.occupancy_grid)
         velocities = torch.zeros(*agents.shape[:2], 2, device=agents.device)
-        for scene in range(len(agents)):
-            columns = box_columns(agents[scene], threshold, grid[:2]).to(agents.device)
+        for scene, columns in enumerate(scene_columns):
             if not len(columns):
                 continue
             scenes = torch.full((len(columns),), scene, device=agents.device)
