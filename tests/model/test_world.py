@@ -12,6 +12,7 @@ from PIL import Image
 from drivepi.clients import wire
 from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, MOVABLE_CLASSES, RANGE_MIN, VOXEL_SIZE
 from drivepi.model import prompts
+from drivepi.model.metrics.objects import in_boxes
 from drivepi.model.world import AgentSpec, CameraConfig, LidarConfig, WorldConfig, generate_scene
 from drivepi.model.world.builder import build_world
 from drivepi.model.world.cameras import CAMERA_CLASS_COLORS, camera_rig
@@ -144,17 +145,10 @@ def test_occlusion_hides_what_is_behind_a_wall():
 def test_box_returns_are_the_newest_sweeps_returns_on_each_agent(scenes):
     for scene, truth in scenes.values():
         newest = scene.lidar_points[scene.lidar_points[:, 4] == 0, :3].astype(np.float64)
-        boxes = truth.boxes.astype(np.float64)
-        offset = newest[None] - boxes[:, None, :3]
-        cos, sin = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
-        along, across = offset[..., 0] * cos + offset[..., 1] * sin, -offset[..., 0] * sin + offset[..., 1] * cos
-
-        def inside(margin: float) -> np.ndarray:  # returns within each box grown by margin (m), [M]
-            return ((np.abs(along) <= boxes[:, 3:4] / 2 + margin) & (np.abs(across) <= boxes[:, 4:5] / 2 + margin)
-                    & (np.abs(offset[..., 2]) <= boxes[:, 5:6] / 2 + margin)).sum(axis=1)
-
+        boxes = truth.boxes[:, :7].astype(np.float64)
         # A return lies on its box's surface, give or take the range noise; a box without returns holds none.
-        assert (inside(-0.1) <= truth.box_returns).all() and (truth.box_returns <= inside(0.15)).all()
+        assert (in_boxes(newest, boxes, margin=-0.1).sum(axis=1) <= truth.box_returns).all()
+        assert (truth.box_returns <= in_boxes(newest, boxes, margin=0.15).sum(axis=1)).all()
         assert (truth.box_returns == 0).any() and (truth.box_returns > 0).mean() > 0.5
 
 
