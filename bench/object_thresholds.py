@@ -10,7 +10,7 @@ completed map (its filled voxels moving with their boxes). For each caption thre
 (``config.object_threshold``: the score an agent needs to be named) it prints the caption facts about agents (the objects named and the per-class
 counts, ``metrics.qa.caption_facts_by_kind``) against the occupancy's connected groups, and the object head's recall
 and precision at it (``metrics.objects.object_matches``); the counts, from every centre's score
-(``dataengine.expected_counts``), do not depend on it. The heads run once per scene; only the thresholds vary.
+(``dataengine.expected_counts``, or with ``config.object_count_chances`` its calibrated counts), do not depend on it. The heads run once per scene; only the thresholds vary.
 """
 
 from __future__ import annotations
@@ -75,6 +75,7 @@ def main() -> None:
             inputs = model.head_inputs(model.encode(preprocess([scene], model.config)))
             drawn, flow_all = model.drawn_maps(inputs)
             agents = model.agents(inputs, drawn, flow_all)
+            counts = None if inputs.agent_counts is None else inputs.agent_counts[0].numpy()  # config.object_count_chances
             records = [r for r in generate_qa(truth, np.random.default_rng(seed), QAConfig(num_status=8, num_class=8))
                        if r["task"] in ("status", "class")]
             seen = seen_agents(truth)
@@ -96,9 +97,10 @@ def main() -> None:
                 if fill is None:
                     facts["groups"] += agent_facts(*describe_occupancy(grid, flow)[:2], seen_truth)
                     for threshold in CAPTION_THRESHOLDS:
-                        named = describe_detections(agents[0].numpy(), grid, threshold)
+                        named = describe_detections(agents[0].numpy(), grid, threshold, counts=counts)
                         facts[threshold] += agent_facts(*named[:2], seen_truth)
-                        matches = object_matches(agents[0].numpy(), truth.boxes[seen], truth.box_labels[seen], threshold)
+                        matches = object_matches(agents[0].numpy(), truth.boxes[seen], truth.box_labels[seen], threshold,
+                                                 counts=counts)
                         for key in OBJECT_COUNTS:
                             found[threshold][key] += matches[key]
     print(f"{args.scenes} scenes of world seed {args.seed}\n")

@@ -1,4 +1,4 @@
-"""The model-side ``drivepi`` subcommands: demo, world, init, train, eval."""
+"""The model-side ``drivepi`` subcommands: demo, world, init, train, dataset, eval, calibrate."""
 
 from __future__ import annotations
 
@@ -78,6 +78,16 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     evaluate.add_argument("--device", default="cpu", help="where to run the model: cpu, cuda, …")
     evaluate.set_defaults(func=run_eval)
+
+    calibrate = subparsers.add_parser("calibrate", help="measure the object head's count chances on world scenes "
+                                                        "and write them into the checkpoint's config")
+    calibrate.add_argument("--model", required=True, help="checkpoint directory with an object head (its config.json "
+                                                         "gains object_count_bins and object_count_chances)")
+    calibrate.add_argument("--scenes", type=int, default=200, help="number of calibration scenes")
+    calibrate.add_argument("--seed", type=int, default=None,
+                           help="world seed of the calibration scenes (default 3000: neither training's nor the eval's)")
+    calibrate.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    calibrate.set_defaults(func=run_calibrate)
 
     from .world.files import add_world_arguments, run_world
 
@@ -246,6 +256,32 @@ def run_frame_check(model, frame: str) -> None:
                 np.array([MOVABLE_CLASSES.index(names[i]) for i in agent]), object_threshold(model.config)))
             print(f"the object head: {found['recall']:.1f} % of the {len(agent)} annotated agents with a LiDAR return "
                   f"found (a centre of their class within 2 m), {found['precision']:.1f} % of its centres on one")
+
+
+def run_calibrate(args: argparse.Namespace) -> None:
+    import torch
+
+    from .calibration import CALIBRATION_SEED, COUNT_BINS, fit_count_chances
+    from .config import DrivePIConfig
+
+    torch.set_num_threads(args.threads)
+    model = load_for_command(args.model)
+    seed = CALIBRATION_SEED if args.seed is None else args.seed
+    if args.scenes < 1:
+        raise SystemExit("--scenes: want 1 or more calibration scenes")
+    if seed in (1000, 2000):
+        raise SystemExit(f"--seed: {seed} is the eval's or the tuning scenes' world seed; calibrate on another")
+    try:
+        chances = fit_count_chances(model, seed, args.scenes, progress=True)
+    except ValueError as error:
+        raise SystemExit(f"--model: {error}") from None
+    config = DrivePIConfig.from_pretrained(args.model)
+    config.object_count_bins, config.object_count_chances = list(COUNT_BINS), chances
+    config.save_pretrained(args.model)
+    print(f"wrote object_count_bins and object_count_chances ({args.scenes} scenes of world seed {seed}) "
+          f"to {args.model}/config.json")
+    for name, row in zip(MOVABLE_CLASSES, chances):
+        print(f"  {name:>20}: " + " ".join(f"{chance:.2f}" for chance in row))
 
 
 def run_eval(args: argparse.Namespace) -> None:

@@ -15,7 +15,7 @@ from typing import Any
 from transformers import AutoConfig, PreTrainedConfig, Qwen2Config
 from transformers.configuration_utils import SubConfigSpec
 
-from drivepi.clients.wire import GRID_SHAPE
+from drivepi.clients.wire import GRID_SHAPE, MOVABLE_CLASSES
 
 # Qwen2.5 shapes (DESIGN §2). transformers' Qwen2Config defaults are Qwen2-7B's, with rope θ 1e4 and
 # untied embeddings, so every preset states tie and θ explicitly.
@@ -134,6 +134,11 @@ class DrivePIConfig(PreTrainedConfig):
     # centres it names (None: 0.3).
     use_object_head: bool = False
     object_threshold: float | None = None
+    # A caption's count of a class, with these: every heatmap peak counted as its chance of being an agent the LiDAR
+    # sees, by its score's bin (heads.calibrated_counts; `drivepi calibrate` measures them on world scenes of a seed
+    # neither training nor eval uses). None: the 64 strongest centres' scores summed (dataengine.expected_counts).
+    object_count_bins: list[float] | None = None
+    object_count_chances: list[list[float]] | None = None
     # The object head also gives each agent's velocity (vx, vy; CenterPoint's), which captions and filled voxels then
     # use (else the median flow of the agent voxels drawn in its box: heads.agent_velocities).
     object_velocity: bool = False
@@ -176,6 +181,15 @@ class DrivePIConfig(PreTrainedConfig):
         if self.track_agents and not (self.motion_time_bins and self.use_object_head):
             raise ValueError("track_agents tracks the object head's boxes in the motion image: turn use_object_head on "
                              "and give motion_time_bins, or turn track_agents off")
+        if (self.object_count_bins is None) != (self.object_count_chances is None):
+            raise ValueError("object_count_bins and object_count_chances go together: give both or neither")
+        if self.object_count_chances is not None:
+            bins, chances = self.object_count_bins, self.object_count_chances
+            if len(bins) < 2 or any(upper <= lower for lower, upper in zip(bins, bins[1:])):
+                raise ValueError(f"object_count_bins {bins}: want two or more rising score edges")
+            if len(chances) != len(MOVABLE_CLASSES) or any(len(row) != len(bins) - 1 for row in chances):
+                raise ValueError(f"object_count_chances: want {len(MOVABLE_CLASSES)} rows of {len(bins) - 1} chances "
+                                 f"(one per class and score bin)")
 
     @property
     def num_vision_tokens(self) -> int:

@@ -70,6 +70,7 @@ from .heads import (
     behind_sources,
     box_columns,
     box_medians,
+    calibrated_counts,
     carve_seen,
     column_tracks,
     column_tracks_at,
@@ -194,10 +195,11 @@ def row_scenes(rows: torch.Tensor, num_rows: int, num_scenes: int) -> torch.Tens
 
 def head_maps_nbytes(heads: HeadInputs) -> int:
     """Bytes of the maps a prefix keeps once its heads have read it (``PrefixState.heads``): F_out, the dense
-    neck's map, the LiDAR branches' maps and the decoded agents (the ego status, the command, the seen-through image
+    neck's map, the LiDAR branches' maps and the decoded agents and their counts (the ego status, the command, the seen-through image
     and the motion image the tracks read are the prefix's own tensors)."""
     return sum(t.numel() * t.element_size()
-               for t in (heads.features, heads.dense, heads.motion, heads.returns, heads.agents) if t is not None)
+               for t in (heads.features, heads.dense, heads.motion, heads.returns, heads.agents, heads.agent_counts)
+               if t is not None)
 
 
 def share_prefixes(prefixes: Sequence[PrefixState]) -> SharedPrefix:
@@ -510,7 +512,11 @@ class DrivePI(PreTrainedModel):
             used = [t for t in (self.config.agent_fill_threshold, self.config.object_threshold) if t is not None]
             threshold = min(used, default=math.inf)
             with torch.no_grad():
-                found = head.decode(head(inputs), inputs)
+                raw = head(inputs)
+                found = head.decode(raw, inputs)
+                if self.config.object_count_chances is not None:
+                    inputs.agent_counts = calibrated_counts(head.peaks(raw), self.config.object_count_bins,
+                                                            self.config.object_count_chances)
                 if not self.config.object_velocity:
                     columns = None
                     if drawn is None or flow is None:
@@ -550,6 +556,14 @@ class DrivePI(PreTrainedModel):
         """:meth:`agents` of a prefix's scenes."""
         return self.agents(self.head_inputs(prefix))
 
+    def agent_counts(self, prefix: PrefixState) -> torch.Tensor | None:
+        """[B, C]: the agents per movable class a caption states, with ``config.object_count_chances``
+        (``heads.calibrated_counts``); None without them (a caption then sums its agents' scores,
+        ``dataengine.expected_counts``) or without an object head."""
+        inputs = self.head_inputs(prefix)
+        self.agents(inputs)
+        return inputs.agent_counts
+
     def scene_accounts(self, prefix: PrefixState, labels: np.ndarray, flow: np.ndarray) -> list[SceneAccount]:
         """A caption's account of each scene of ``prefix`` (road layout, "Nearby: …") from its occupancy ``labels``
         [B, X, Y, Z] and ``flow`` (what its routes return) and, with an object head and ``object_threshold``, the
@@ -558,8 +572,10 @@ class DrivePI(PreTrainedModel):
         objects = None if threshold is None else self.objects(prefix)
         if threshold is None or objects is None:  # the occupancy's connected groups
             return [describe_scene(labels[i], flow[i]) for i in range(len(labels))]
-        found = objects.float().cpu().numpy()
-        return [describe_scene(labels[i], flow[i], found[i], threshold) for i in range(len(labels))]
+        found, counts = objects.float().cpu().numpy(), self.agent_counts(prefix)
+        counts = None if counts is None else counts.cpu().numpy()
+        return [describe_scene(labels[i], flow[i], found[i], threshold, None if counts is None else counts[i])
+                for i in range(len(labels))]
 
     def describe_scene(self, prefix: PrefixState) -> SceneAccount:
         """A caption's account of one scene (:meth:`scene_accounts`)."""

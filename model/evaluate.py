@@ -138,8 +138,9 @@ def evaluate(model: DrivePI, config: EvalConfig = EvalConfig(), progress: bool =
             agent_counts[key] = agent_counts.get(key, 0.0) + agents[key]
         objects, seen = model.objects(prefix), seen_agents(truth)
         if objects is not None:
+            counts = model.agent_counts(prefix)
             found = object_matches(objects[0].float().cpu().numpy(), truth.boxes[seen], truth.box_labels[seen],
-                                   object_threshold(model.config))
+                                   object_threshold(model.config), counts=None if counts is None else counts[0].cpu().numpy())
             for key in OBJECT_COUNTS:
                 object_counts[key] = object_counts.get(key, 0.0) + found[key]
         plan, obstacles = heads.trajectory[0, 0].float().cpu().numpy(), future_obstacles(truth)

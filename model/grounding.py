@@ -515,11 +515,12 @@ class SceneAccount:
 
 
 def describe_scene(labels: np.ndarray, flow: np.ndarray, objects: np.ndarray | None = None,
-                   threshold: float = 0.0) -> SceneAccount:
+                   threshold: float = 0.0, counts: np.ndarray | None = None) -> SceneAccount:
     """A caption's account of one scene as its occupancy [X, Y, Z] and flow [X, Y, Z, 2] maps show it, its agents
     the object head's agents ``objects`` [K, 11] (``DrivePI.agents``) scoring ``threshold`` or more when given (else the
-    occupancy's groups)."""
-    contents = describe_occupancy(labels, flow) if objects is None else describe_detections(objects, labels, threshold)
+    occupancy's groups), counted as ``counts`` [C] says (``DrivePI.agent_counts``) when given."""
+    contents = (describe_occupancy(labels, flow) if objects is None
+                else describe_detections(objects, labels, threshold, counts=counts))
     return SceneAccount(describe_layout(labels), format_contents(*contents))
 
 

@@ -72,6 +72,7 @@ class HeadInputs:
     motion: torch.Tensor | None = None  # [B, C_b, X·s, Y·s], at the occupancy grid's resolution
     returns: torch.Tensor | None = None  # [B, C_b, X·s, Y·s]
     agents: torch.Tensor | None = None  # [B, K, 11] the object head's decoded agents, once asked (DrivePI.agents)
+    agent_counts: torch.Tensor | None = None  # [B, C] its calibrated counts per class, with them (heads.calibrated_counts)
     seen: torch.Tensor | None = None  # uint8 [B, Z, X, Y] how the LiDAR saw through each voxel (encoder.seen_through)
     motion_counts: torch.Tensor | None = None  # uint8 [B, T, X, Y] the motion image itself, which agent tracks read
 
@@ -538,11 +539,15 @@ class ObjectHead(DenseHead):
         weights = {"objects/velocity": self.velocity_weight}
         return {"objects": sum(weights.get(name, 1.0) * term for name, term in terms.items()), **terms}
 
-    def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None) -> torch.Tensor:
+    def peaks(self, raw: torch.Tensor) -> torch.Tensor:
+        """[B, C, X, Y]: the heatmap's scores at its peaks (its class's 3×3 maxima), zero elsewhere."""
         scores = torch.sigmoid(raw[:, : self.classes].float())
-        peaks = scores * (scores == F.max_pool2d(scores, 3, stride=1, padding=1))  # (B, C, X, Y)
+        return scores * (scores == F.max_pool2d(scores, 3, stride=1, padding=1))
+
+    def decode(self, raw: torch.Tensor, inputs: HeadInputs | None = None, max_objects: int | None = None) -> torch.Tensor:
+        peaks = self.peaks(raw)  # (B, C, X, Y)
         b, c, nx, ny = peaks.shape
-        score, index = peaks.flatten(1).topk(min(self.max_objects, c * nx * ny), dim=1)  # (B, K)
+        score, index = peaks.flatten(1).topk(min(max_objects or self.max_objects, c * nx * ny), dim=1)  # (B, K)
         label, cell = index // (nx * ny), index % (nx * ny)
         code = raw[:, self.classes :].float().flatten(2).gather(2, cell[:, None].expand(-1, raw.shape[1] - c, -1))
         x = RANGE_MIN[0] + (cell // ny + code[:, 0]) * self.cell
@@ -551,6 +556,21 @@ class ObjectHead(DenseHead):
         yaw = torch.atan2(code[:, 6], code[:, 7])
         velocity = code[:, losses.BOX_CODE :].unbind(1)  # (vx, vy) with a velocity conv, else nothing
         return torch.stack([x, y, label.float(), score, code[:, 2], *sizes.unbind(1), yaw, *velocity], dim=-1)  # (B, K, 9 | 11)
+
+
+def calibrated_counts(peaks: torch.Tensor, bins: Sequence[float], chances: Sequence[Sequence[float]]) -> torch.Tensor:
+    """[B, C]: agents per class that the heatmap ``peaks`` [B, C, X, Y] (:meth:`ObjectHead.peaks`) add up to, each
+    peak counting as its chance of being an agent: ``chances`` [C][len(bins) − 1] by the bin of ``bins`` (rising
+    edges; a peak below the first counts nothing) its score falls in, as ``calibration.fit_count_chances``
+    measures them. The raw scores are no such chances: a scene holds thousands of peaks scoring 0.01–0.15, so
+    their sum counts nothing sensible, and the focal loss leaves the stronger ones off too."""
+    edges = torch.as_tensor(bins, dtype=peaks.dtype, device=peaks.device)
+    table = torch.as_tensor(chances, dtype=peaks.dtype, device=peaks.device)  # (C, bins − 1)
+    index = torch.bucketize(peaks, edges, right=True) - 1  # edges[i] <= score < edges[i + 1]
+    counted = index >= 0
+    index = index.clamp(0, table.shape[1] - 1)  # a score of 1.0 is in the last bin
+    classes = torch.arange(table.shape[0], device=peaks.device)[None, :, None, None].expand_as(index)
+    return (table[classes, index] * counted).sum(dim=(2, 3))
 
 
 # The agents' columns (DrivePI.agents): ObjectHead.decode gives the last two only with config.object_velocity.

@@ -97,27 +97,36 @@ OBJECT_MATCH_DISTANCE = 2.0  # m between a found centre and its box's, as a capt
 OBJECT_COUNTS = ("object_boxes", "objects_found", "objects_matched", "count_classes", "counts_right")
 
 
-def object_matches(objects: np.ndarray, boxes: np.ndarray, box_labels: np.ndarray, threshold: float,
-                   max_distance: float = OBJECT_MATCH_DISTANCE) -> dict[str, float]:
-    """How an object head's centres ``objects`` [K, ≥4] (x, y, class, score, …; those scoring ``threshold`` or more)
-    stand against the agent boxes [M, ≥2] of classes ``box_labels`` [M]: each, strongest first, takes the nearest
-    free box of its class within ``max_distance`` (CenterPoint-style matching by centre distance).
-
-    Returns the counts (boxes, centres found, matched, classes present in either, classes counted right by the
-    captions' estimate from every centre, ``dataengine.expected_counts``), which add up over scenes;
-    :func:`object_percentages` gives recall, precision and counts right (%).
-    """
-    found = objects[objects[:, 3] >= threshold, :4]
-    found = found[np.argsort(-found[:, 3], kind="stable")]
+def matched_centres(objects: np.ndarray, boxes: np.ndarray, box_labels: np.ndarray,
+                    max_distance: float = OBJECT_MATCH_DISTANCE) -> np.ndarray:
+    """bool [K]: which of the centres ``objects`` [K, ≥4] (x, y, class, score, …) stand on an agent box [M, ≥2] of
+    their class ``box_labels`` [M]: each, strongest first, takes the nearest box of its class not yet taken
+    within ``max_distance`` (CenterPoint-style matching by centre distance)."""
+    matched = np.zeros(len(objects), dtype=bool)
     free = np.ones(len(boxes), dtype=bool)
-    matched = 0
-    for x, y, label, _ in found:
+    for index in np.argsort(-objects[:, 3], kind="stable"):
+        x, y, label = objects[index, :3]
         distance = np.hypot(boxes[:, 0] - x, boxes[:, 1] - y) if len(boxes) else np.zeros(0)
         candidates = np.flatnonzero(free & (box_labels == int(label)) & (distance <= max_distance))
         if len(candidates):
             free[candidates[np.argmin(distance[candidates])]] = False
-            matched += 1
-    stated = expected_counts(objects)
+            matched[index] = True
+    return matched
+
+
+def object_matches(objects: np.ndarray, boxes: np.ndarray, box_labels: np.ndarray, threshold: float,
+                   max_distance: float = OBJECT_MATCH_DISTANCE, counts: np.ndarray | None = None) -> dict[str, float]:
+    """How an object head's centres ``objects`` [K, ≥4] (x, y, class, score, …; those scoring ``threshold`` or more)
+    stand against the agent boxes [M, ≥2] of classes ``box_labels`` [M] (:func:`matched_centres`).
+
+    Returns the counts (boxes, centres found, matched, classes present in either, classes counted right by the
+    captions' estimate: ``counts`` [C] when given, as ``DrivePI.agent_counts``, else from every centre,
+    ``dataengine.expected_counts``), which add up over scenes; :func:`object_percentages` gives recall, precision
+    and counts right (%).
+    """
+    found = objects[objects[:, 3] >= threshold]
+    matched = int(matched_centres(found, boxes, box_labels, max_distance).sum())
+    stated = expected_counts(objects) if counts is None else np.rint(np.asarray(counts, dtype=np.float64)).astype(int)
     true = np.bincount(np.asarray(box_labels, dtype=int), minlength=len(MOVABLE_CLASSES))
     present = (stated > 0) | (true > 0)
     return {"object_boxes": float(len(boxes)), "objects_found": float(len(found)), "objects_matched": float(matched),

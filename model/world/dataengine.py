@@ -308,21 +308,24 @@ AGENT_COLUMNS = 11  # an agent row as DrivePI.agents gives it (heads.AGENT_FIELD
 
 
 def describe_detections(detections: np.ndarray, labels: np.ndarray, threshold: float, radius: float = 30.0,
-                        max_objects: int = 8) -> tuple[tuple[CaptionObject, ...], dict[str, int], bool, bool]:
+                        max_objects: int = 8, counts: np.ndarray | None = None
+                        ) -> tuple[tuple[CaptionObject, ...], dict[str, int], bool, bool]:
     """What a caption says about the surroundings from an object head's agents, with the occupancy grid for the
     static hazards: as :func:`describe_occupancy`, but the agents it names are the detected centres
     (``detections`` [K, 11], ``heads.AGENT_FIELDS``: x, y in metres, class, score, …, vx, vy) scoring
-    ``threshold`` or more, each moving at its own velocity; its counts are every centre's :func:`expected_counts`."""
+    ``threshold`` or more, each moving at its own velocity; its counts are ``counts`` [C] (expected agents per
+    class, rounded; ``heads.calibrated_counts``) when given, else every centre's :func:`expected_counts`."""
     if detections.ndim != 2 or detections.shape[1] != AGENT_COLUMNS:
         raise ValueError(f"detections: want [K, {AGENT_COLUMNS}] agents (x … vx, vy), got {list(detections.shape)}")
     found: list[tuple[float, CaptionObject]] = []
-    counts = {name: int(count) for name, count in zip(MOVABLE_CLASSES, expected_counts(detections)) if count}
+    stated = expected_counts(detections) if counts is None else np.rint(np.asarray(counts, dtype=np.float64)).astype(int)
+    per_class = {name: int(count) for name, count in zip(MOVABLE_CLASSES, stated) if count}
     for x, y, label, _, *_, vx, vy in detections[detections[:, 3] >= threshold]:
         distance = float(np.hypot(x, y))
         if distance <= radius:
             speed = _speed(float(np.hypot(vx, vy)))
             found.append((distance, CaptionObject(MOVABLE_CLASSES[int(label)], round(distance, 1), _direction(x, y), speed)))
-    return surroundings(found, counts, labels, max_objects)
+    return surroundings(found, per_class, labels, max_objects)
 
 
 # Reading a layout off a grid: a cross road shows as road reaching at least ARM_LENGTH beyond the main road's
