@@ -264,13 +264,13 @@ def run_calibrate(args: argparse.Namespace) -> None:
     from .calibration import CALIBRATION_SEED, COUNT_BINS, fit_count_chances
     from .config import DrivePIConfig
 
-    torch.set_num_threads(args.threads)
-    model = load_for_command(args.model)
     seed = CALIBRATION_SEED if args.seed is None else args.seed
     if args.scenes < 1:
         raise SystemExit("--scenes: want 1 or more calibration scenes")
     if seed in (1000, 2000):
         raise SystemExit(f"--seed: {seed} is the eval's or the tuning scenes' world seed; calibrate on another")
+    torch.set_num_threads(args.threads)
+    model = load_for_command(args.model)
     try:
         chances = fit_count_chances(model, seed, args.scenes, progress=True)
     except ValueError as error:
