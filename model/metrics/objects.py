@@ -24,7 +24,7 @@ from scipy import ndimage
 
 from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, MOVABLE_CLASSES, RANGE_MIN, VOXEL_SIZE
 
-from ..world.dataengine import expected_counts
+from ..world.dataengine import stated_counts
 from .consistency import voxel_index
 
 PHANTOM_MARGIN = 1.0  # m around a box within which a predicted agent counts as that box's
@@ -120,13 +120,13 @@ def object_matches(objects: np.ndarray, boxes: np.ndarray, box_labels: np.ndarra
     stand against the agent boxes [M, ≥2] of classes ``box_labels`` [M] (:func:`matched_centres`).
 
     Returns the counts (boxes, centres found, matched, classes present in either, classes counted right by the
-    captions' estimate: ``counts`` [C] when given, as ``DrivePI.agent_counts``, else from every centre,
-    ``dataengine.expected_counts``), which add up over scenes; :func:`object_percentages` gives recall, precision
+    captions' estimate, ``dataengine.stated_counts``: ``counts`` [C] when given, as ``DrivePI.agent_counts``, else
+    from every centre), which add up over scenes; :func:`object_percentages` gives recall, precision
     and counts right (%).
     """
     found = objects[objects[:, 3] >= threshold]
     matched = int(matched_centres(found, boxes, box_labels, max_distance).sum())
-    stated = expected_counts(objects) if counts is None else np.rint(np.asarray(counts, dtype=np.float64)).astype(int)
+    stated = stated_counts(objects, counts)
     true = np.bincount(np.asarray(box_labels, dtype=int), minlength=len(MOVABLE_CLASSES))
     present = (stated > 0) | (true > 0)
     return {"object_boxes": float(len(boxes)), "objects_found": float(len(found)), "objects_matched": float(matched),

@@ -304,6 +304,12 @@ def expected_counts(detections: np.ndarray) -> np.ndarray:
     return np.rint(sums).astype(int)
 
 
+def stated_counts(detections: np.ndarray, counts: np.ndarray | None = None) -> np.ndarray:
+    """Agents per movable class [8] a caption states: ``counts`` [C] rounded (``heads.calibrated_counts``) when
+    given, else :func:`expected_counts` of the object head's centres ``detections``."""
+    return expected_counts(detections) if counts is None else np.rint(np.asarray(counts, dtype=np.float64)).astype(int)
+
+
 AGENT_COLUMNS = 11  # an agent row as DrivePI.agents gives it (heads.AGENT_FIELDS): x, y, class, score, z, l, w, h, yaw, vx, vy
 
 
@@ -318,8 +324,7 @@ def describe_detections(detections: np.ndarray, labels: np.ndarray, threshold: f
     if detections.ndim != 2 or detections.shape[1] != AGENT_COLUMNS:
         raise ValueError(f"detections: want [K, {AGENT_COLUMNS}] agents (x … vx, vy), got {list(detections.shape)}")
     found: list[tuple[float, CaptionObject]] = []
-    stated = expected_counts(detections) if counts is None else np.rint(np.asarray(counts, dtype=np.float64)).astype(int)
-    per_class = {name: int(count) for name, count in zip(MOVABLE_CLASSES, stated) if count}
+    per_class = {name: int(count) for name, count in zip(MOVABLE_CLASSES, stated_counts(detections, counts)) if count}
     for x, y, label, _, *_, vx, vy in detections[detections[:, 3] >= threshold]:
         distance = float(np.hypot(x, y))
         if distance <= radius:
