@@ -172,8 +172,9 @@ def seen_agents(truth: GroundTruth) -> np.ndarray:
 
 
 def describe(truth: GroundTruth, radius: float = 30.0, max_objects: int = 8) -> Caption:
-    """The caption's content: ego state, road, action, and of the agents the LiDAR sees (:func:`seen_agents`)
-    the nearest ones and the counts per class."""
+    """The caption's content: ego state, road, action, of the agents the LiDAR sees (:func:`seen_agents`) the
+    nearest ones and the counts per class, and whether it sees traffic cones and barriers (``truth.static_returns``:
+    a cone hidden behind a parked car is as unknowable as the car behind a bus)."""
     seen = seen_agents(truth)
     boxes, box_labels = truth.boxes[seen].astype(np.float64), truth.box_labels[seen]
     centres = boxes[:, :2]
@@ -196,8 +197,8 @@ def describe(truth: GroundTruth, radius: float = 30.0, max_objects: int = 8) -> 
         action=int(truth.action),
         objects=objects,
         counts={name: count for name, count in counts.items() if count},
-        cones=bool((truth.labels == CLASSES.index("traffic_cone")).any()),
-        barriers=bool((truth.labels == CLASSES.index("barrier")).any()),
+        cones=bool(truth.static_returns[CLASSES.index("traffic_cone")]),
+        barriers=bool(truth.static_returns[CLASSES.index("barrier")]),
     )
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivepi.clients.wire import Ego, Scene
+from drivepi.clients.wire import CLASSES, Ego, Scene
 from drivepi.model.world.builder import build_world
 from drivepi.model.world.cameras import render_cameras
 from drivepi.model.world.config import WorldConfig
@@ -31,8 +31,10 @@ def generate_scene(seed: int, config: WorldConfig = WorldConfig(), name: str | N
     if config.with_lidar:
         scan = cast_lidar(world, config.lidar, sensor_rng)
         points, origins, hits = scan.points, scan.origins, scan.newest_hits(len(world.boxes))
+        static_hits = scan.newest_static_hits(world.num_static)
     else:
         points, hits = None, np.zeros(len(world.boxes), dtype=np.int64)
+        static_hits = np.zeros(len(CLASSES), dtype=np.int64)
         origins = np.zeros((0, 3), dtype=np.float32)
     cameras = render_cameras(world, config.cameras) if config.with_cameras else []
     status = Ego(
@@ -42,5 +44,5 @@ def generate_scene(seed: int, config: WorldConfig = WorldConfig(), name: str | N
         command=ego.command,
     )
     scene = Scene(lidar_points=points, cameras=cameras, ego=status)
-    truth = build_ground_truth(world, name or f"seed_{seed}", seed, origins, hits)
+    truth = build_ground_truth(world, name or f"seed_{seed}", seed, origins, hits, static_hits)
     return scene, truth

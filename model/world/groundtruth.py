@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivepi.clients.wire import FREE_LABEL, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE, Occupancy
+from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE, Occupancy
 from drivepi.model.world.builder import World
 from drivepi.model.world.geometry import Boxes, range_pairs
 
@@ -33,8 +33,10 @@ class GroundTruth:
     ``trajectory`` float32 [6,2] cumulative waypoints at 0.5 s steps, ``command`` (wire.COMMANDS),
     ``action`` (index into prompts.ACTIONS), ``boxes`` float32 [M,9] (x, y, z, l, w, h, yaw, vx, vy) of
     the agents whose centre lies in the grid with ``box_labels`` uint8 [M] and ``box_returns`` uint16 [M] (the
-    newest LiDAR sweep's returns on each, as nuScenes annotations' ``num_lidar_pts``), ``lidar_origins`` float32
-    [S,3] (newest sweep first), ``ego_velocity`` float32 [2] and the road ``layout``.
+    newest LiDAR sweep's returns on each, as nuScenes annotations' ``num_lidar_pts``), ``static_returns`` uint32
+    [len(CLASSES)] (the newest sweep's returns inside the grid on the static structure, by class: the cones and
+    barriers a caption tells of are the ones it hits), ``lidar_origins`` float32 [S,3] (newest sweep
+    first), ``ego_velocity`` float32 [2] and the road ``layout``.
 
     Example::
 
@@ -54,6 +56,7 @@ class GroundTruth:
     boxes: np.ndarray
     box_labels: np.ndarray
     box_returns: np.ndarray
+    static_returns: np.ndarray
     lidar_origins: np.ndarray
     ego_velocity: np.ndarray
 
@@ -108,8 +111,10 @@ def voxelize(world: World) -> tuple[np.ndarray, np.ndarray]:
     return labels, flow
 
 
-def build_ground_truth(world: World, name: str, seed: int, lidar_origins: np.ndarray, box_hits: np.ndarray) -> GroundTruth:
-    """The truth of ``world``; ``box_hits`` [len(world.boxes)] counts the newest sweep's returns on each box."""
+def build_ground_truth(world: World, name: str, seed: int, lidar_origins: np.ndarray, box_hits: np.ndarray,
+                       static_hits: np.ndarray) -> GroundTruth:
+    """The truth of ``world``; ``box_hits`` [len(world.boxes)] counts the newest sweep's returns on each box, and
+    ``static_hits`` [len(CLASSES)] those inside the grid on the static structure by class."""
     labels, flow = voxelize(world)
     agents, agent_hits = world.agents, np.asarray(box_hits)[world.num_static:]
     low, high = np.array(RANGE_MIN), np.array(RANGE_MIN) + VOXEL_SIZE * np.array(GRID_SHAPE)
@@ -129,6 +134,7 @@ def build_ground_truth(world: World, name: str, seed: int, lidar_origins: np.nda
         boxes=table.astype(np.float32),
         box_labels=agents.labels.astype(np.uint8),
         box_returns=np.minimum(agent_hits[in_grid], np.iinfo(np.uint16).max).astype(np.uint16),
+        static_returns=np.asarray(static_hits).astype(np.uint32),
         lidar_origins=np.asarray(lidar_origins, dtype=np.float32).reshape(-1, 3),  # [S,3]
         ego_velocity=np.array([ego.speed, 0.0], dtype=np.float32),
     )

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivepi.clients.wire import CLASSES, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE
 from drivepi.model.world.builder import World
 from drivepi.model.world.config import LidarConfig
 from drivepi.model.world.geometry import Boxes, range_pairs, wrap_angle
@@ -34,6 +35,14 @@ class LidarScan:
         """int64 [num_boxes]: the newest sweep's returns on each world box (nuScenes' ``num_lidar_pts``)."""
         newest = (self.points[:, 4] == 0) & (self.targets >= 0)
         return np.bincount(self.targets[newest], minlength=num_boxes)
+
+    def newest_static_hits(self, num_static: int) -> np.ndarray:
+        """int64 [len(CLASSES)]: the newest sweep's returns inside the occupancy grid on the static structure (world
+        boxes ``0 … num_static − 1``), by class."""
+        low = np.asarray(RANGE_MIN)
+        inside = ((self.points[:, :3] >= low) & (self.points[:, :3] < low + VOXEL_SIZE * np.asarray(GRID_SHAPE))).all(axis=1)
+        chosen = (self.points[:, 4] == 0) & (self.targets >= 0) & (self.targets < num_static) & inside
+        return np.bincount(self.labels[chosen], minlength=len(CLASSES))
 
 
 def _cull(boxes: Boxes, origin: np.ndarray, azimuth0: float, num_columns: int, elevations: np.ndarray,

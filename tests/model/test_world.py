@@ -18,6 +18,7 @@ from drivepi.model.world.builder import build_world
 from drivepi.model.world.cameras import CAMERA_CLASS_COLORS, camera_rig
 from drivepi.model.world.ego import COMMAND_LATERAL, STOP_ACTION, STOP_DISTANCE
 from drivepi.model.world.geometry import Boxes, footprint_corners, footprints_overlap
+from drivepi.model.world.groundtruth import GROUND_LEVEL
 
 SEEDS = (0, 1, 2, 3)
 
@@ -150,6 +151,23 @@ def test_box_returns_are_the_newest_sweeps_returns_on_each_agent(scenes):
         assert (in_boxes(newest, boxes, margin=-0.1).sum(axis=1) <= truth.box_returns).all()
         assert (truth.box_returns <= in_boxes(newest, boxes, margin=0.15).sum(axis=1)).all()
         assert (truth.box_returns == 0).any() and (truth.box_returns > 0).mean() > 0.5
+
+
+def test_static_returns_are_the_newest_sweeps_returns_on_the_structure_by_class(scenes):
+    for scene, truth in scenes.values():
+        newest = scene.lidar_points[scene.lidar_points[:, 4] == 0, :3]
+        index = voxel_index(newest)
+        index = index[((index >= 0) & (index < np.array(GRID_SHAPE))).all(axis=1)]
+        above_ground = index[:, 2] > GROUND_LEVEL
+        assert truth.static_returns.shape == (len(CLASSES),) and truth.static_returns.dtype == np.uint32
+        assert not truth.static_returns[: len(MOVABLE_CLASSES)].any()  # agents are boxes of their own
+        for name in ("traffic_cone", "barrier", "manmade"):
+            label = CLASSES.index(name)
+            # A return on a structure lands in (or, by the range noise, next to) one of its voxels.
+            inside = (truth.labels[tuple(index[above_ground].T)] == label).sum()
+            near = dilate(truth.labels == label)[tuple(index.T)].sum()
+            assert 0.5 * inside <= truth.static_returns[label] <= near, name
+        assert truth.static_returns[CLASSES.index("manmade")] > 1000  # the buildings along the street
 
 
 def test_older_sweeps_see_moving_agents_where_they_were():

@@ -6,13 +6,14 @@ import argparse
 import collections
 import io
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from PIL import Image
 
 from drivepi.clients import wire
-from drivepi.clients.wire import FREE_LABEL
+from drivepi.clients.wire import CLASSES, FREE_LABEL
 from drivepi.model import prompts
 from drivepi.model.world import WorldConfig, generate_scene, load_ground_truth, save_ground_truth
 from drivepi.model.world.dataengine import (
@@ -146,6 +147,19 @@ def test_caption_names_nearby_agents_with_their_state(truths):
     assert parse_caption("not a caption") is None
 
 
+def test_caption_tells_of_the_cones_and_barriers_the_lidar_sees(truths):
+    truth = next(t for t in truths if (t.labels == CLASSES.index("traffic_cone")).any())
+    cone, barrier = CLASSES.index("traffic_cone"), CLASSES.index("barrier")
+    hits = truth.static_returns.copy()
+    hits[[cone, barrier]] = [5, 0]
+    caption = describe(replace(truth, static_returns=hits))
+    assert caption.cones and not caption.barriers
+    assert "Traffic cones are on the road." in format_caption(caption)
+    hidden = hits.copy()
+    hidden[cone] = 0  # every cone behind something: the grid holds them, the sweep shows none
+    assert not describe(replace(truth, static_returns=hidden)).cones
+
+
 def road_grid(kind: str, ego_x: float, yaw: float = 0.0) -> np.ndarray:
     """An occupancy grid holding only the ground of a road layout of ``kind``, seen from an ego at map
     (``ego_x``, -1.7) heading ``yaw``: the road where the layout puts it, terrain elsewhere."""
@@ -175,7 +189,7 @@ def test_the_occupancy_tells_the_same_story_as_the_boxes(truths):
     truth = truths[1]
     boxes = describe(truth)
     objects, counts, cones, barriers = describe_occupancy(truth.labels, truth.flow)
-    assert (cones, barriers) == (boxes.cones, boxes.barriers)
+    assert (cones or not boxes.cones) and (barriers or not boxes.barriers)  # the grid holds the hazards the LiDAR sees
     assert sum(counts.values()) >= 0.8 * sum(boxes.counts.values())
     nearest = boxes.objects[0]
     assert any(o.name == nearest.name and abs(o.distance - nearest.distance) < 1.0 and o.direction == nearest.direction
