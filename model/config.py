@@ -142,6 +142,10 @@ class DrivePIConfig(PreTrainedConfig):
     # The object head also gives each agent's velocity (vx, vy; CenterPoint's), which captions and filled voxels then
     # use (else the median flow of the agent voxels drawn in its box: heads.agent_velocities).
     object_velocity: bool = False
+    # The object head also reads the newest sweep's returns per voxel and the motion image at full resolution through
+    # a LiDAR branch of its own with this many channels (heads.ObjectLidar; needs motion_time_bins and
+    # use_voxel_returns). 0: none.
+    object_lidar_channels: int = 0
     # With an object head: the free voxels inside an agent box scoring this or more take its class (an agent's
     # far side, which no ray reaches; heads.complete_agents). None: the occupancy head's voxels as they are.
     agent_fill_threshold: float | None = None
@@ -181,6 +185,10 @@ class DrivePIConfig(PreTrainedConfig):
         if self.track_agents and not (self.motion_time_bins and self.use_object_head):
             raise ValueError("track_agents tracks the object head's boxes in the motion image: turn use_object_head on "
                              "and give motion_time_bins, or turn track_agents off")
+        if self.object_lidar_channels and not (self.use_object_head and self.motion_time_bins and self.use_voxel_returns):
+            raise ValueError("object_lidar_channels is the object head's LiDAR branch over the voxel returns and the "
+                             "motion image: turn use_object_head and use_voxel_returns on and give motion_time_bins, "
+                             "or set it to 0")
         if (self.object_count_bins is None) != (self.object_count_chances is None):
             raise ValueError("object_count_bins and object_count_chances go together: give both or neither")
         if self.object_count_chances is not None:

@@ -417,6 +417,14 @@ class DrivePI(PreTrainedModel):
         heads = (self.heads["flow"], self.heads["occupancy"])
         return {head.image: head.lidar_map(images.get(head.image)) for head in heads}
 
+    def count_images(self, images: dict[str, torch.Tensor | None], tracks: bool) -> dict[str, torch.Tensor | None]:
+        """The LiDAR images ``images`` (by PrefixState field) that :class:`HeadInputs` carries as counts: the motion
+        image for the object head's LiDAR branch, and for the agent tracks when ``tracks``; the voxel returns for
+        the branch."""
+        branch = bool(self.config.object_lidar_channels)
+        return {"motion_counts": images.get("motion") if branch or (tracks and self.config.track_agents) else None,
+                "returns_counts": images.get("returns") if branch else None}
+
     def head_inputs(self, prefix: PrefixState) -> HeadInputs:
         """What the dense heads read for a prefix: F_out, the dense neck's map, the ego status and the command.
 
@@ -439,7 +447,7 @@ class DrivePI(PreTrainedModel):
         dense = None if self.dense_neck is None else self.dense_neck(features, prefix.bev)
         return HeadInputs(features, prefix.ego, prefix.ego_mask, prefix.command, dense,
                           **self.lidar_maps(prefix.lidar_images), seen=prefix.seen,
-                          motion_counts=prefix.motion if self.config.track_agents else None)
+                          **self.count_images(prefix.lidar_images, tracks=True))
 
     # ------------------------------------------------------------------------------------------ heads
 
@@ -465,7 +473,7 @@ class DrivePI(PreTrainedModel):
             labels, flow = fill_behind(labels, flow, drawn, self.config.fill_behind_depth, inputs.seen)
         if self.config.carve_seen_through and inputs.seen is not None:
             labels = carve_seen(labels, inputs.seen)
-        if inputs.motion_counts is not None:  # config.track_agents
+        if self.config.track_agents and inputs.motion_counts is not None:
             flow = walk_flow(labels, flow, column_tracks(inputs.motion_counts, self.config.max_time_lag))
         return labels, agents_only(flow, labels)
 
@@ -527,7 +535,7 @@ class DrivePI(PreTrainedModel):
                     velocities = (self._box_velocities(inputs, found, threshold, columns) if drawn is None or flow is None
                                   else agent_velocities(drawn, flow, found, threshold))
                     found = torch.cat([found, velocities], dim=-1)
-                if inputs.motion_counts is not None:  # config.track_agents
+                if self.config.track_agents and inputs.motion_counts is not None:
                     found = track_velocities(found, inputs.motion_counts, threshold, self.config.max_time_lag)
             inputs.agents = found
         return inputs.agents
@@ -613,7 +621,7 @@ class DrivePI(PreTrainedModel):
             carved = seen == SEEN_CLEAR
             label = label.masked_fill(carved, FREE_LABEL)
             probs[carved] = nn.functional.one_hot(label[carved], probs.shape[1]).to(probs)
-        if inputs.motion_counts is not None:  # as dense_heads ends (walk_flow)
+        if self.config.track_agents and inputs.motion_counts is not None:  # as dense_heads ends (walk_flow)
             tracks = column_tracks_at(inputs.motion_counts, scenes, voxels[:, :2], self.config.max_time_lag)
             flow = torch.where(walking(label, tracks)[:, None], tracks.to(flow.dtype), flow)
         return VoxelReadout(probs, label, agents_only(flow, label))
@@ -869,7 +877,8 @@ class DrivePI(PreTrainedModel):
                 prefix = PrefixState([layer.keys for layer in cache.layers], [layer.values for layer in cache.layers],
                                      vision, scenes.ego, scenes.ego_mask, scenes.command)
         dense = None if self.dense_neck is None else self.dense_neck(features, bev if self.bev_decoder.skip else None)
-        inputs = HeadInputs(features, scenes.ego, scenes.ego_mask, scenes.command, dense, **self.lidar_maps(images))
+        inputs = HeadInputs(features, scenes.ego, scenes.ego_mask, scenes.command, dense, **self.lidar_maps(images),
+                            **self.count_images(images, tracks=False))
         output = DrivePIOutput(features)
         if targets is not None:
             for name, head in self.heads.items():

@@ -75,6 +75,7 @@ class HeadInputs:
     agent_counts: torch.Tensor | None = None  # [B, C] its calibrated counts per class, with them (heads.calibrated_counts)
     seen: torch.Tensor | None = None  # uint8 [B, Z, X, Y] how the LiDAR saw through each voxel (encoder.seen_through)
     motion_counts: torch.Tensor | None = None  # uint8 [B, T, X, Y] the motion image itself, which agent tracks read
+    returns_counts: torch.Tensor | None = None  # uint8 [B, Z, X, Y] the newest sweep's returns per voxel (ObjectLidar)
 
     @property
     def voxel_features(self) -> torch.Tensor:
@@ -453,6 +454,34 @@ class ActionDiffusionHead(DenseHead):
         return raw.float().cumsum(dim=-2)
 
 
+class ObjectLidar(nn.Module):
+    """The object head's own LiDAR branch: the newest sweep's returns per voxel and the motion image, counts at the
+    occupancy grid's resolution (read as log1p), → features [B, C, X/s, Y/s] added to the head's stem at its cells.
+
+    A 3×3 stem at full resolution, a stride-s 3×3 conv down to the head's cells, and residual dilated 3×3 convs;
+    the projection starts at zero, so a trained head given the branch predicts what it did until the branch learns.
+    Why: the head otherwise sees the LiDAR only through the occupancy and flow heads' branch maps, learned for
+    voxels and flow and averaged over its 0.8 m cells, and on the tuning scenes it named a true agent's class on
+    seven in ten of its trucks, buses and two-wheelers, whose sizes (which the returns show) tell them apart.
+    """
+
+    dilations = (1, 2)
+
+    def __init__(self, in_channels: int, channels: int, out_channels: int, stride: int) -> None:
+        super().__init__()
+        self.stem = nn.Conv2d(in_channels, channels, 3, padding=1)
+        self.down = nn.Conv2d(channels, channels, 3, stride=stride, padding=1)
+        self.blocks = nn.ModuleList(BranchBlock(channels, channels, 3, padding=d, dilation=d) for d in self.dilations)
+        self.projection = BranchProjection(channels, out_channels, 1)
+
+    def forward(self, returns: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+        counts = torch.cat([returns, motion], dim=1).to(self.stem.weight.dtype)
+        x = F.silu(self.down(F.silu(self.stem(torch.log1p(counts)))))
+        for block in self.blocks:
+            x = x + block(F.silu(x))
+        return self.projection(F.silu(x))
+
+
 class CentreHeatmap(nn.Conv2d):
     """The object head's heatmap conv; its bias starts at a 10 % prior (CenterNet's), so the first steps are not
     spent unlearning a 50 % score on every empty cell."""
@@ -494,6 +523,8 @@ class ObjectHead(DenseHead):
         self.norms = nn.ModuleList(nn.GroupNorm(8, c) for _ in self.dilations)
         self.heatmap = CentreHeatmap(c, self.classes, 1)
         self.box = nn.Conv2d(c, losses.BOX_CODE, 1)
+        self.lidar = (ObjectLidar(config.occupancy_grid[2] + config.motion_time_bins, config.object_lidar_channels, c,
+                                  self.scale) if config.object_lidar_channels else None)
         # A conv of its own, not two more box-code channels, so a trained head without it loads unchanged; it
         # starts at zero (standing still) rather than at random speeds.
         self.velocity = nn.Conv2d(c, 2, 1) if config.object_velocity else None
@@ -508,6 +539,8 @@ class ObjectHead(DenseHead):
 
     def forward(self, inputs: HeadInputs) -> torch.Tensor:
         x = F.silu(self.stem_norm(self.stem(self.input_norm(self.maps(inputs)))))
+        if self.lidar is not None:
+            x = x + self.lidar(inputs.returns_counts, inputs.motion_counts)
         for block, norm in zip(self.blocks, self.norms):
             x = x + F.silu(norm(block(x)))
         return torch.cat([self.heatmap(x), self.box(x), *([] if self.velocity is None else [self.velocity(x)])], dim=1)

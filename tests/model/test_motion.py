@@ -10,6 +10,7 @@ import torch
 from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
 from drivepi.model.checkpoint import DEFAULT_DIR, load_model
 from drivepi.model.drivepi import PrefixState
+from drivepi.model.heads import DenseTargets
 from drivepi.model.encoder import motion_image, voxel_returns
 from drivepi.model.preprocess import SceneBatch, preprocess
 from drivepi.model.train import PrefixCache, without_history
@@ -172,3 +173,27 @@ def test_a_columns_track_reads_the_walk_around_it_and_only_pedestrian_voxels_tak
     assert torch.equal(moved[0, i, j, 4], tracks[0, i, j])  # the walker's voxel walks
     changed = (moved != flow).any(dim=-1)
     assert changed.sum() == 1  # not the car's voxel above it, the standing body's, or any free voxel
+
+
+def test_the_object_heads_own_lidar_branch_starts_as_it_was_and_learns_from_the_returns(scenes):
+    before = load_model(DEFAULT_DIR)
+    net = load_model(DEFAULT_DIR, object_lidar_channels=8)
+    prefix = net.encode(preprocess(scenes[:2], net.config))
+    assert torch.equal(net.agents(net.head_inputs(prefix)), before.agents(before.head_inputs(before.encode(
+        preprocess(scenes[:2], before.config)))))  # a zero projection: the same agents
+    # The training forward feeds it the same counts and its loss reaches the branch.
+    truth_boxes = [torch.tensor([[10.0, 5.0, 0.9, 4.6, 1.9, 1.7, 0.0, 0.0, 0.0]])] * 2
+    targets = DenseTargets(None, None, None, boxes=truth_boxes, box_labels=[torch.tensor([0])] * 2)
+    loss = net(prefix, targets=targets, loss_heads=["objects"]).losses["objects"]
+    loss.backward()
+    branch = net.heads["objects"].lidar
+    assert branch.projection.weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        branch.projection.weight.normal_(std=0.05)
+    fresh = PrefixState.concat([prefix.select(0), prefix.select(1)])
+    assert not torch.equal(net.agents(net.head_inputs(fresh)), before.agents(before.head_inputs(before.encode(
+        preprocess(scenes[:2], before.config)))))  # now it reads the returns
+    from drivepi.model.config import DrivePIConfig
+
+    with pytest.raises(ValueError, match="object_lidar_channels"):
+        DrivePIConfig(object_lidar_channels=8, use_object_head=True, motion_time_bins=5, use_voxel_returns=False)
