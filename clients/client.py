@@ -240,6 +240,12 @@ class Client(_Base):
         response = self._request("GET", f"/v1/scenes/{sid}/trajectory", sid=sid, params=_trajectory_params(samples, seed))
         return Trajectory.from_json(response.json())
 
+    def agents(self, sid: str, min_score: float | None = None) -> dict[str, Any]:
+        """The object head's agents and per-class counts (``drivepi.agents/1``): what a caption's "Nearby" and
+        "In the grid" are written from; ``min_score`` defaults to the score from which a caption names one."""
+        params = {} if min_score is None else {"min_score": min_score}
+        return self._request("GET", f"/v1/scenes/{sid}/agents", sid=sid, params=params).json()
+
     def bev_png(self, sid: str, z_min: float | None = None, z_max: float | None = None) -> bytes:
         """The bird's-eye picture of the predicted occupancy, flow and plan (PNG bytes), height-sliced."""
         return self._request("GET", f"/v1/scenes/{sid}/bev.png", sid=sid, params=_bev_params(z_min, z_max)).content
@@ -352,6 +358,10 @@ class AsyncClient(_Base):
         response = await self._request("GET", f"/v1/scenes/{sid}/trajectory", sid=sid,
                                        params=_trajectory_params(samples, seed))
         return Trajectory.from_json(response.json())
+
+    async def agents(self, sid: str, min_score: float | None = None) -> dict[str, Any]:
+        params = {} if min_score is None else {"min_score": min_score}
+        return (await self._request("GET", f"/v1/scenes/{sid}/agents", sid=sid, params=params)).json()
 
     async def bev_png(self, sid: str, z_min: float | None = None, z_max: float | None = None) -> bytes:
         return (await self._request("GET", f"/v1/scenes/{sid}/bev.png", sid=sid, params=_bev_params(z_min, z_max))).content

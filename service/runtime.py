@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE
+from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, MOVABLE_CLASSES, RANGE_MIN, VOXEL_SIZE
 from drivepi.model.checkpoint import load_default, load_model
 from drivepi.model.drivepi import DrivePI
 
@@ -98,7 +98,20 @@ def model_card(model: DrivePI) -> dict:
         "classes": list(CLASSES),
         "free_label": FREE_LABEL,
         "trajectory": {"waypoints": 6, "dt": 0.5},
+        "objects": object_card(model),
     }
+
+
+def object_card(model: DrivePI) -> dict | None:
+    """What the agents route serves (None: the model has no object head): the movable classes, the score from which
+    a caption names an agent, and the weakest score whose boxes carry a velocity (those that fill voxels or are
+    named; ``DrivePI.agents``)."""
+    config = model.config
+    if "objects" not in model.heads:
+        return None
+    used = [t for t in (config.agent_fill_threshold, config.object_threshold) if t is not None]
+    return {"classes": list(MOVABLE_CLASSES), "named_from": config.object_threshold,
+            "velocity_from": min(used, default=None), "calibrated_counts": config.object_count_chances is not None}
 
 
 @dataclass

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE, Occupancy
+from drivepi.clients.wire import FREE_LABEL, GRID_SHAPE, RANGE_MIN, VOXEL_SIZE, Occupancy
 from drivepi.model.world.builder import World
 from drivepi.model.world.geometry import Boxes, range_pairs
 

@@ -249,6 +249,12 @@ class EngineClient:
         arrays = unpack_arrays(blob)
         return arrays["labels"], arrays["flow"]
 
+    async def agents(self, scene_id: str, deadline: float | None = None) -> tuple[np.ndarray | None, np.ndarray | None]:
+        blob, scene = await self._call("agents", scene_id, deadline)
+        self._update(scene_id, scene)
+        arrays = unpack_arrays(blob)
+        return arrays.get("agents"), arrays.get("counts")
+
     async def trajectory(self, scene_id: str, num_samples: int = 1, seed: int | None = None,
                          deadline: float | None = None) -> np.ndarray:
         if num_samples < 1:

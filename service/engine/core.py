@@ -9,7 +9,7 @@ written by the decode lane itself. As vLLM's engine core behind its API server.
 Messages (msgpack arrays; ``rid`` is the service's request number):
 
 - in: ``add rid sid meta batch``, ``delete rid sid``, ``prefix rid sid deadline``, ``occupancy rid sid
-  deadline``, ``trajectory rid sid samples seed deadline``, ``generate rid sid question params
+  deadline``, ``agents rid sid deadline``, ``trajectory rid sid samples seed deadline``, ``generate rid sid question params
   deadline``, ``cancel rid``, ``drain rid timeout``, ``stop``;
 - out: ``ready card config``, ``ok rid value hooks state``, ``err rid [name message retry_after] hooks state``, ``step events
   hooks`` (a decode step's tokens, ends and errors), ``beat state hooks scenes`` (every 50 ms: health,
@@ -141,6 +141,9 @@ class EngineCore:
         elif kind == "occupancy":
             rid, sid, deadline = args
             self._start(rid, self._occupancy(sid, deadline))
+        elif kind == "agents":
+            rid, sid, deadline = args
+            self._start(rid, self._agents(sid, deadline))
         elif kind == "trajectory":
             rid, sid, samples, seed, deadline = args
             self._start(rid, self._trajectory(sid, samples, seed, deadline))
@@ -194,6 +197,11 @@ class EngineCore:
     async def _occupancy(self, sid: str, deadline: float | None) -> list:
         labels, flow = await self.engine.occupancy(sid, deadline)
         return [pack_arrays(labels=labels, flow=flow), self._scene(sid)]
+
+    async def _agents(self, sid: str, deadline: float | None) -> list:
+        agents, counts = await self.engine.agents(sid, deadline)
+        arrays = {name: array for name, array in (("agents", agents), ("counts", counts)) if array is not None}
+        return [pack_arrays(**arrays), self._scene(sid)]
 
     async def _trajectory(self, sid: str, samples: int, seed: int | None, deadline: float | None) -> bytes:
         return pack_arrays(waypoints=await self.engine.trajectory(sid, samples, seed, deadline))

@@ -41,7 +41,7 @@ from .config import EngineConfig
 from .errors import BatchFailed, DeadlineExceeded, Draining, EngineError, SceneNotFound
 from .observer import EngineObserver
 from .requests import OccupancyItem, PrefillItem, Sequence, TokenEvent, TokenStream, TrajectoryItem, WorkItem
-from .runner import ModelRunner
+from .runner import ModelRunner, SceneMaps
 from .scene_cache import SceneCache, SceneEntry
 from .scheduler import Scheduler, StepPlan
 
@@ -208,10 +208,21 @@ class Engine:
 
     async def occupancy(self, scene_id: str, deadline: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(labels uint8 [X,Y,Z], flow float16 [X,Y,Z,2]), cached with the scene after the first call."""
+        maps = await self._maps(scene_id, deadline)
+        return maps.labels, maps.flow
+
+    async def agents(self, scene_id: str, deadline: float | None = None) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The object head's agents float32 [K, 11] (``heads.AGENT_FIELDS``, strongest first) and its calibrated
+        counts per class float32 [C], as the scene's captions state them (None without them); drawn with the
+        occupancy on the background lane and cached with it."""
+        maps = await self._maps(scene_id, deadline)
+        return maps.agents, maps.counts
+
+    async def _maps(self, scene_id: str, deadline: float | None) -> SceneMaps:
         prefix = await self.prefix(scene_id, deadline)
         entry = self.entry(scene_id)
         if entry.occupancy is not None:
-            return entry.occupancy, entry.flow
+            return SceneMaps(entry.occupancy, entry.flow, entry.account, entry.agents, entry.agent_counts)
         item = OccupancyItem(scene_id=scene_id, prefix=prefix, deadline=deadline)
         return await self._shared(("occupancy", scene_id), item)
 
@@ -387,13 +398,14 @@ class Engine:
                 item.fail(BatchFailed(f"occupancy heads failed: {exc}"))
             return
         self.observer.on_batch("occupancy", len(items), time.monotonic() - started)
-        for item, (labels, flow, account) in zip(items, results):
+        for item, maps in zip(items, results):
             entry = self.cache.get(item.scene_id, count=False)
             if entry is not None:
-                entry.occupancy, entry.flow, entry.account = labels, flow, account
+                entry.occupancy, entry.flow, entry.account = maps.labels, maps.flow, maps.account
+                entry.agents, entry.agent_counts = maps.agents, maps.counts
         self.cache.refresh()
-        for item, (labels, flow, _) in zip(items, results):
-            item.resolve((labels, flow))
+        for item, maps in zip(items, results):
+            item.resolve(maps)
 
     def _run_trajectories(self, items: list[TrajectoryItem]) -> None:
         started = self._started("trajectory", items)

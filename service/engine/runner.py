@@ -8,6 +8,8 @@ that ends frees its row.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -18,6 +20,19 @@ from drivepi.model.preprocess import SceneBatch
 
 from .kv import RunningKV
 from .requests import OccupancyItem, PrefillItem, Sequence, TrajectoryItem
+
+
+@dataclass
+class SceneMaps:
+    """What the background lane draws of one scene beside its prefix: the occupancy route's labels uint8 [X, Y, Z]
+    and flow float16 [X, Y, Z, 2], a caption's account, and the object head's agents float32 [K, 11]
+    (``heads.AGENT_FIELDS``) with its calibrated counts per class float32 [C] (None without them)."""
+
+    labels: np.ndarray
+    flow: np.ndarray
+    account: SceneAccount
+    agents: np.ndarray | None
+    counts: np.ndarray | None
 
 
 class ModelRunner:
@@ -41,13 +56,18 @@ class ModelRunner:
         return states
 
     @torch.inference_mode()
-    def occupancy(self, items: list[OccupancyItem]) -> list[tuple[np.ndarray, np.ndarray, SceneAccount]]:
-        """Occupancy, flow and a caption's account of the scene for several scenes in one batch."""
+    def occupancy(self, items: list[OccupancyItem]) -> list[SceneMaps]:
+        """Occupancy, flow, a caption's account of the scene and the object head's agents for several scenes in one
+        batch."""
         prefix = PrefixState.concat([item.prefix for item in items])
         labels, flow = self.model.dense_heads(prefix)
         labels_np, flow_np = labels.cpu().numpy(), flow.cpu().numpy()
         accounts = self.model.scene_accounts(prefix, labels_np, flow_np)
-        return [(labels_np[i], flow_np[i].astype(np.float16), accounts[i]) for i in range(len(items))]
+        agents, counts = self.model.objects(prefix), self.model.agent_counts(prefix)
+        return [SceneMaps(labels_np[i], flow_np[i].astype(np.float16), accounts[i],
+                          None if agents is None else agents[i].float().cpu().numpy(),
+                          None if counts is None else counts[i].float().cpu().numpy())
+                for i in range(len(items))]
 
     @torch.inference_mode()
     def plan(self, item: TrajectoryItem) -> np.ndarray:

@@ -30,6 +30,8 @@ class SceneEntry:
     occupancy: np.ndarray | None = None  # uint8 [X, Y, Z]
     flow: np.ndarray | None = None  # float16 [X, Y, Z, 2]: what the wire sends, half the memory
     account: SceneAccount | None = None  # a caption's road layout and "Nearby: …" as the dense heads say them
+    agents: np.ndarray | None = None  # float32 [K, 11] the object head's agents, drawn with the occupancy
+    agent_counts: np.ndarray | None = None  # float32 [C] its calibrated counts per class
     # The uploaded (name, JPEG/PNG bytes) per camera, for viewers; counted in the cache bound like the rest.
     images: tuple[tuple[str, bytes], ...] = ()
     scene_bytes: int = field(init=False)
@@ -74,7 +76,7 @@ class SceneEntry:
         total = self.scene_bytes
         if self.prefix is not None:
             total += self.prefix.nbytes
-        for array in (self.occupancy, self.flow):
+        for array in (self.occupancy, self.flow, self.agents, self.agent_counts):
             if array is not None:
                 total += array.nbytes
         return total

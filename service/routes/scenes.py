@@ -1,4 +1,4 @@
-"""Scenes: upload (content-addressed), status, delete, occupancy and trajectory (pictures: pictures.py)."""
+"""Scenes: upload (content-addressed), status, delete, occupancy, agents and trajectory (pictures: pictures.py)."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from drivepi.clients.wire import (
     CLASSES,
     FREE_LABEL,
     GRID_SHAPE,
+    MOVABLE_CLASSES,
     OCCUPANCY_FORMAT,
     RANGE_MIN,
     VOXEL_SIZE,
@@ -83,6 +84,48 @@ async def get_occupancy(
         return JSONResponse(occupancy_json(occupancy, flow))
     payload = await asyncio.to_thread(encode_occupancy, occupancy, encoding, flow)
     return Response(payload, media_type="application/msgpack")
+
+
+AGENTS_FORMAT = "drivepi.agents/1"
+
+
+@router.get("/{sid}/agents")
+async def get_agents(
+    sid: str, request: Request, runtime: RuntimeDep, engine: EngineDep, deadline: DeadlineDep,
+    min_score: Annotated[float | None, Query(ge=0.0, le=1.0, description="the weakest agent score returned; "
+                                             "default: the score from which a caption names an agent")] = None,
+) -> dict:
+    """The object head's agents (boxes in the ego frame, strongest first) and the counts per class a caption states:
+    what a caption's "Nearby" and "In the grid" are written from, as structured data."""
+    card = (runtime.card or {}).get("objects")
+    if card is None:
+        raise ApiError(404, "no_object_head", "the served model has no object head: it finds no agents one by one")
+    floor = card["velocity_from"]
+    score = card["named_from"] if min_score is None else min_score
+    if score is None:
+        score = floor if floor is not None else 0.0
+    if floor is not None and score < floor:
+        raise ApiError(422, "invalid_parameter", f"min_score: {score} is below {floor}, the weakest score whose boxes "
+                       "carry a velocity")
+    started = time.perf_counter()
+    agents, counts = await engine.agents(sid, deadline)
+    request.state.inference_s = time.perf_counter() - started
+    return agents_json(sid, agents, counts, score, with_velocity=floor is not None)
+
+
+def agents_json(sid: str, agents: np.ndarray, counts: np.ndarray | None, min_score: float, with_velocity: bool) -> dict:
+    """The agents route's body: ``agents`` [K, 11] (``heads.AGENT_FIELDS``) scoring ``min_score`` or more."""
+    rows = agents[agents[:, 3] >= min_score]
+    return {
+        "format": AGENTS_FORMAT, "scene_id": sid, "frame": "ego", "min_score": min_score,
+        # Unrounded, so a client computes the distances and counts a caption states exactly as it does.
+        "agents": [{"label": MOVABLE_CLASSES[int(row[2])], "score": float(row[3]),
+                    "center": [float(v) for v in (row[0], row[1], row[4])], "size": [float(v) for v in row[5:8]],
+                    "yaw": float(row[8]), "velocity": [float(v) for v in row[9:11]] if with_velocity else None}
+                   for row in rows],
+        # What "In the grid: …" rounds: the expected agents per class the LiDAR sees (None without calibration).
+        "counts": None if counts is None else {name: float(c) for name, c in zip(MOVABLE_CLASSES, counts)},
+    }
 
 
 @router.get("/{sid}/trajectory")

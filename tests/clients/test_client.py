@@ -12,7 +12,7 @@ import pytest
 from support import ServerProcess, free_port
 
 from drivepi.clients import AsyncClient, Client, DrivePIError
-from drivepi.clients.wire import GRID_SHAPE, Ego, Scene, encode_scene, scene_id
+from drivepi.clients.wire import GRID_SHAPE, MOVABLE_CLASSES, Ego, Scene, encode_scene, scene_id
 
 QUESTION = "What is the safe action of the ego car?"
 
@@ -43,6 +43,9 @@ def test_client_session(server_url):
         trajectory = client.trajectory(sid, samples=2, seed=3)
         assert trajectory.waypoints.shape == (6, 2) and trajectory.samples.shape == (2, 6, 2)
         assert client.models()["preset"] == "tiny"
+        agents = client.agents(sid, min_score=0.3)
+        assert agents["scene_id"] == sid and all(a["score"] >= 0.3 and len(a["center"]) == 3 for a in agents["agents"])
+        assert set(agents["counts"]) == set(MOVABLE_CLASSES)
         assert client.health()
         png = client.bev_png(sid, z_min=0.0, z_max=2.0)
         assert png[:8] == b"\x89PNG\r\n\x1a\n"

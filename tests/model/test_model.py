@@ -207,8 +207,9 @@ def test_forward_output_and_loss_terms(model, scenes):
         # The heads read what the forward gives them (F_out, and the dense neck's map of it), and say what the
         # serving path says.
         dense = None if model.dense_neck is None else model.dense_neck(out.features, encode(model, scenes[:1]).bev)
-        inputs = HeadInputs(out.features, batch.ego, batch.ego_mask, batch.command, dense,
-                            **model.lidar_maps(model.lidar_images(batch)))
+        images = model.lidar_images(batch)
+        inputs = HeadInputs(out.features, batch.ego, batch.ego_mask, batch.command, dense, **model.lidar_maps(images),
+                            **model.count_images(images, tracks=True))
         labels = drawn = model.heads["occupancy"].decode(model.heads["occupancy"](inputs), inputs)
         if model.config.agent_fill_threshold is not None:  # the route completes the agents the object head finds
             from drivepi.model.heads import complete_agents

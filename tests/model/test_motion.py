@@ -10,8 +10,8 @@ import torch
 from drivepi.clients.wire import RANGE_MIN, VOXEL_SIZE
 from drivepi.model.checkpoint import DEFAULT_DIR, load_model
 from drivepi.model.drivepi import PrefixState
-from drivepi.model.heads import DenseTargets
 from drivepi.model.encoder import motion_image, voxel_returns
+from drivepi.model.heads import DenseTargets
 from drivepi.model.preprocess import SceneBatch, preprocess
 from drivepi.model.train import PrefixCache, without_history
 
@@ -64,7 +64,7 @@ def test_without_history_keeps_the_newest_bin_of_the_chosen_scenes():
 def test_heads_given_branches_start_as_they_were_and_their_voxels_read_as_the_map(tmp_path, scenes):
     # A checkpoint without branches (nor the object head, which reads their maps, nor its tracks).
     before = load_model(DEFAULT_DIR, motion_time_bins=0, use_voxel_returns=False, use_object_head=False,
-                        track_agents=False)
+                        track_agents=False, object_lidar_channels=0)
     before.save_pretrained(tmp_path)
     net = load_model(tmp_path, motion_time_bins=5, use_voxel_returns=True)
     batch = preprocess(scenes[:2], net.config)
@@ -175,9 +175,10 @@ def test_a_columns_track_reads_the_walk_around_it_and_only_pedestrian_voxels_tak
     assert changed.sum() == 1  # not the car's voxel above it, the standing body's, or any free voxel
 
 
-def test_the_object_heads_own_lidar_branch_starts_as_it_was_and_learns_from_the_returns(scenes):
-    before = load_model(DEFAULT_DIR)
-    net = load_model(DEFAULT_DIR, object_lidar_channels=8)
+def test_the_object_heads_own_lidar_branch_starts_as_it_was_and_learns_from_the_returns(tmp_path, scenes):
+    before = load_model(DEFAULT_DIR, object_lidar_channels=0)  # a checkpoint whose object head has no branch
+    before.save_pretrained(tmp_path)
+    net = load_model(tmp_path, object_lidar_channels=8)
     prefix = net.encode(preprocess(scenes[:2], net.config))
     assert torch.equal(net.agents(net.head_inputs(prefix)), before.agents(before.head_inputs(before.encode(
         preprocess(scenes[:2], before.config)))))  # a zero projection: the same agents

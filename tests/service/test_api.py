@@ -7,6 +7,7 @@ own, so the order of the tests does not matter.
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -29,7 +30,15 @@ from support import (
     wait_for,
 )
 
-from drivepi.clients.wire import CLASSES, FREE_LABEL, GRID_SHAPE, decode_occupancy, encode_scene
+from drivepi.clients.wire import (
+    CLASSES,
+    FREE_LABEL,
+    GRID_SHAPE,
+    MOVABLE_CLASSES,
+    decode_occupancy,
+    encode_scene,
+)
+from drivepi.model.world.dataengine import parse_caption
 
 QUESTION = "What is the safe action of the ego car?"
 
@@ -288,7 +297,8 @@ def test_other_bad_requests(client, scene_body, ready_scene):
     error_of(client.post(answer_url, content=b"{not json", headers={"content-type": "application/json"}), 400)
     unknown = "0" * 64
     for method, url in (("GET", f"/v1/scenes/{unknown}"), ("GET", f"/v1/scenes/{unknown}/occupancy"),
-                        ("GET", f"/v1/scenes/{unknown}/trajectory"), ("DELETE", f"/v1/scenes/{unknown}")):
+                        ("GET", f"/v1/scenes/{unknown}/trajectory"), ("GET", f"/v1/scenes/{unknown}/agents"),
+                        ("DELETE", f"/v1/scenes/{unknown}")):
         assert error_of(client.request(method, url), 404, unknown)["type"] == "scene_not_found"
     error_of(client.post(f"/v1/scenes/{unknown}/answer", json={"question": QUESTION}), 404, unknown)
     for content_type in ("application/json", "text/plain", None):
@@ -298,6 +308,9 @@ def test_other_bad_requests(client, scene_body, ready_scene):
     error_of(client.post("/v1/infer", json={"scene": "x"}), 415, "application/msgpack")
     error_of(client.post("/v1/scenes", content=b"", headers=MSGPACK), 400, "body")
     error_of(client.get(f"/v1/scenes/{ready_scene}/trajectory", params={"samples": 0}), 422, "samples")
+    error_of(client.get(f"/v1/scenes/{ready_scene}/agents", params={"min_score": 1.5}), 422, "min_score")
+    floor = client.get("/v1/models").json()["data"][0]["objects"]["velocity_from"]
+    error_of(client.get(f"/v1/scenes/{ready_scene}/agents", params={"min_score": floor / 2}), 422, "min_score")
     error_of(client.get(f"/v1/scenes/{ready_scene}/trajectory", params={"seed": -1}), 422, "seed")
     error_of(client.get(f"/v1/scenes/{ready_scene}/occupancy", params={"encoding": "rle"}), 422, "encoding")
     for request, field in (({"question": QUESTION}, "scene"), ({"scene": "text"}, "scene"),
@@ -477,6 +490,19 @@ def test_answers_say_what_the_other_routes_of_the_same_scene_return(client):
         steps = [(float(x), float(y)) for x, y in re.findall(r"\((-?\d+\.\d+), (-?\d+\.\d+)\)", text)]
         assert len(steps) == 6, text
         assert np.abs(np.cumsum(steps, axis=0) - np.asarray(plan["waypoints"])).max() <= 0.05, (text, plan)
+
+    # A caption's "Nearby" and "In the grid" are the agents route's agents and counts.
+    caption = parse_caption(client.post(f"/v1/scenes/{sid}/answer", json={"question": "Describe the driving scene.",
+                                                                          "max_new_tokens": 400}).json()["text"])
+    found = client.get(f"/v1/scenes/{sid}/agents").json()
+    assert found["format"] == "drivepi.agents/1" and found["agents"] and found["min_score"] == 0.6
+    assert all(a["score"] >= 0.6 and a["label"] in MOVABLE_CLASSES for a in found["agents"])
+    nearby = sorted(((math.hypot(*a["center"][:2]), a) for a in found["agents"] if math.hypot(*a["center"][:2]) <= 30),
+                    key=lambda pair: pair[0])[:8]
+    assert [(o.name, o.distance) for o in caption.objects] == [(a["label"], round(d, 1)) for d, a in nearby]
+    assert caption.counts == {name: round(c) for name, c in found["counts"].items() if round(c)}
+    weaker = client.get(f"/v1/scenes/{sid}/agents", params={"min_score": 0.3}).json()["agents"]
+    assert len(weaker) > len(found["agents"]) and weaker[: len(found["agents"])] == found["agents"]
 
     occupancy = decode_occupancy(client.get(f"/v1/scenes/{sid}/occupancy", params={"encoding": "dense"}).content)
     movable = np.argwhere(occupancy.labels < 8)
