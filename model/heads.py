@@ -692,6 +692,7 @@ def box_medians(voxels: torch.Tensor, flow: torch.Tensor, agents: torch.Tensor, 
 # track 94 %). A car's older returns lie metres outside its box; there the flow head is right 95 % of the time.
 TRACKED_CLASSES = (MOVABLE_CLASSES.index("pedestrian"),)
 TRACK_MARGIN = 0.5  # m around a box where its older returns are looked for: a walker's 0.45 s at up to ~1.8 m/s
+TRACK_RECENTRES = 1  # times a box's window is moved onto its newest returns before its track is fitted
 TRACK_MIN_SPEED = 0.4  # m/s: slower tracks are a standing body's noise (0.2 m/s at the median); the box keeps its own
 TRACK_BASELINE_BINS = 2  # the track needs returns this many time bins (0.2 s) older than the newest, or more
 
@@ -719,16 +720,24 @@ def fit_tracks(weight: torch.Tensor, moments: torch.Tensor, max_time_lag: float)
 def agent_tracks(motion: torch.Tensor, agents: torch.Tensor, threshold: float, max_time_lag: float) -> torch.Tensor:
     """[B, K, 2]: each ``TRACKED_CLASSES`` box of ``agents`` [B, K, ≥9] scoring ``threshold`` or more moving as its
     returns within ``TRACK_MARGIN`` of it do in the motion image ``motion`` [B, T, X, Y] (``encoder.motion_image``,
-    time-lag bins up to ``max_time_lag``; :func:`fit_tracks`). NaN for the other boxes and where untracked."""
+    time-lag bins up to ``max_time_lag``; :func:`fit_tracks`), the window first moved onto the centroid of the newest
+    sweep's returns in it: a box a few tenths off its body cuts the trail on one side and skews the track (on 24 tuning scenes the
+    named pedestrians' velocity error fell 0.41 → 0.28 m/s on average so). NaN for the other boxes and where
+    untracked."""
     tracks = torch.full((*agents.shape[:2], 2), math.nan, device=agents.device)
     grid = tuple(motion.shape[2:])
     classes = torch.tensor(TRACKED_CLASSES, device=agents.device)
+    low = torch.tensor(RANGE_MIN[:2], device=agents.device)
     for scene, box in torch.nonzero((agents[..., 3] >= threshold) & torch.isin(agents[..., 2].long(), classes)).tolist():
         row = agents[scene, box].clone()
         row[5:7] += 2 * TRACK_MARGIN
-        cells = box_columns(row[None], threshold, grid).to(agents.device)
-        cells = cells[in_footprint(voxel_centres(cells) - row[:2], row)]
-        counts = motion[scene][:, cells[:, 0], cells[:, 1]].float()  # (T, N)
+        for moved in range(TRACK_RECENTRES + 1):
+            cells = box_columns(row[None], threshold, grid).to(agents.device)
+            cells = cells[in_footprint(voxel_centres(cells) - row[:2], row)]
+            counts = motion[scene][:, cells[:, 0], cells[:, 1]].float()  # (T, N)
+            if moved == TRACK_RECENTRES or not counts[0].any():
+                break
+            row[:2] = low + ((counts[0] @ cells.float()) / counts[0].sum() + 0.5) * VOXEL_SIZE
         tracks[scene, box] = fit_tracks(counts.sum(dim=1), counts @ cells.float(), max_time_lag)
     return tracks
 
