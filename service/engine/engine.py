@@ -41,8 +41,8 @@ from .config import EngineConfig
 from .errors import BatchFailed, DeadlineExceeded, Draining, EngineError, SceneNotFound
 from .observer import EngineObserver
 from .requests import OccupancyItem, PrefillItem, Sequence, TokenEvent, TokenStream, TrajectoryItem, WorkItem
-from .runner import ModelRunner, SceneMaps
-from .scene_cache import SceneCache, SceneEntry
+from .runner import ModelRunner
+from .scene_cache import SceneCache, SceneEntry, SceneMaps
 from .scheduler import Scheduler, StepPlan
 
 log = logging.getLogger("drivepi.engine")
@@ -221,8 +221,8 @@ class Engine:
     async def _maps(self, scene_id: str, deadline: float | None) -> SceneMaps:
         prefix = await self.prefix(scene_id, deadline)
         entry = self.entry(scene_id)
-        if entry.occupancy is not None:
-            return SceneMaps(entry.occupancy, entry.flow, entry.account, entry.agents, entry.agent_counts)
+        if entry.maps is not None:
+            return entry.maps
         item = OccupancyItem(scene_id=scene_id, prefix=prefix, deadline=deadline)
         return await self._shared(("occupancy", scene_id), item)
 
@@ -401,8 +401,7 @@ class Engine:
         for item, maps in zip(items, results):
             entry = self.cache.get(item.scene_id, count=False)
             if entry is not None:
-                entry.occupancy, entry.flow, entry.account = maps.labels, maps.flow, maps.account
-                entry.agents, entry.agent_counts = maps.agents, maps.counts
+                entry.maps = maps
         self.cache.refresh()
         for item, maps in zip(items, results):
             item.resolve(maps)
@@ -460,15 +459,15 @@ class Engine:
         scene (a caption asks for it when submitted, so it is usually there), waiting for that run if it is
         under way, else the dense heads here (the whole map: ~0.3 s on the tiny preset's CPU)."""
         entry = self.cache.get(sequence.scene_id, count=False)
-        if entry is None or entry.account is None:
+        if entry is None or entry.maps is None:
             with self._lock:
                 running = self._inflight.get(("occupancy", sequence.scene_id))
             if running is not None and self.config.background_lane:
                 with contextlib.suppress(Exception):  # a failed run: compute it here instead
                     running.future.result(timeout=self.config.stall_timeout_s or None)
                 entry = self.cache.get(sequence.scene_id, count=False)
-        if entry is not None and entry.account is not None:
-            return entry.account
+        if entry is not None and entry.maps is not None:
+            return entry.maps.account
         return self.model.describe_scene(sequence.prefix)
 
     def _decode_step(self) -> None:

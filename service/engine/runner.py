@@ -8,31 +8,17 @@ that ends frees its row.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 
 from drivepi.model.drivepi import DrivePI, PrefixState
 from drivepi.model.generation import plan_seed
-from drivepi.model.grounding import RowFacts, SceneAccount
+from drivepi.model.grounding import RowFacts
 from drivepi.model.preprocess import SceneBatch
 
 from .kv import RunningKV
 from .requests import OccupancyItem, PrefillItem, Sequence, TrajectoryItem
-
-
-@dataclass
-class SceneMaps:
-    """What the background lane draws of one scene beside its prefix: the occupancy route's labels uint8 [X, Y, Z]
-    and flow float16 [X, Y, Z, 2], a caption's account, and the object head's agents float32 [K, 11]
-    (``heads.AGENT_FIELDS``) with its calibrated counts per class float32 [C] (None without them)."""
-
-    labels: np.ndarray
-    flow: np.ndarray
-    account: SceneAccount
-    agents: np.ndarray | None
-    counts: np.ndarray | None
+from .scene_cache import SceneMaps
 
 
 class ModelRunner:

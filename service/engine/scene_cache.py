@@ -21,17 +21,31 @@ from drivepi.model.preprocess import SceneBatch
 
 
 @dataclass
+class SceneMaps:
+    """What the background lane draws of one scene beside its prefix: the occupancy route's labels uint8 [X, Y, Z]
+    and flow float16 [X, Y, Z, 2] (what the wire sends, half the memory), a caption's road layout and "Nearby: …"
+    as the dense heads say them, and the object head's agents float32 [K, 11] (``heads.AGENT_FIELDS``) with its
+    calibrated counts per class float32 [C] (None without them)."""
+
+    labels: np.ndarray
+    flow: np.ndarray
+    account: SceneAccount
+    agents: np.ndarray | None
+    counts: np.ndarray | None
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.labels, self.flow, self.agents, self.counts) if a is not None)
+
+
+@dataclass
 class SceneEntry:
     batch: SceneBatch  # one scene, preprocessed
     num_points: int = 0
     num_cameras: int = 0
     created: float = 0.0
     prefix: PrefixState | None = None
-    occupancy: np.ndarray | None = None  # uint8 [X, Y, Z]
-    flow: np.ndarray | None = None  # float16 [X, Y, Z, 2]: what the wire sends, half the memory
-    account: SceneAccount | None = None  # a caption's road layout and "Nearby: …" as the dense heads say them
-    agents: np.ndarray | None = None  # float32 [K, 11] the object head's agents, drawn with the occupancy
-    agent_counts: np.ndarray | None = None  # float32 [C] its calibrated counts per class
+    maps: SceneMaps | None = None  # the occupancy run's results, once drawn
     # The uploaded (name, JPEG/PNG bytes) per camera, for viewers; counted in the cache bound like the rest.
     images: tuple[tuple[str, bytes], ...] = ()
     scene_bytes: int = field(init=False)
@@ -59,7 +73,7 @@ class SceneEntry:
 
     @property
     def has_occupancy(self) -> bool:
-        return self.occupancy is not None
+        return self.maps is not None
 
     @property
     def status_row(self) -> tuple[int | None, bool, int]:
@@ -76,9 +90,8 @@ class SceneEntry:
         total = self.scene_bytes
         if self.prefix is not None:
             total += self.prefix.nbytes
-        for array in (self.occupancy, self.flow, self.agents, self.agent_counts):
-            if array is not None:
-                total += array.nbytes
+        if self.maps is not None:
+            total += self.maps.nbytes
         return total
 
 

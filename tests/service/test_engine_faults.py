@@ -48,7 +48,7 @@ def test_a_failing_batch_fails_only_its_requests(make_engine, engine_scenes, ref
         # does not.
         await engine.occupancy("scene-0")
         faults["occupancy"] = 1
-        engine.entry("scene-0").occupancy = None
+        engine.entry("scene-0").maps = None
         heads = await asyncio.gather(engine.occupancy("scene-0"), engine.trajectory("scene-0", 2, seed=0),
                                      return_exceptions=True)
         labels, _flow = await engine.occupancy("scene-0")

@@ -98,7 +98,7 @@ def test_a_caption_reads_its_surroundings_from_the_background_lane(make_engine, 
     assert "Nearby:" in answer.text
     assert threads == []  # neither lane called the single-scene path: the occupancy batch wrote it
     assert answer.token_ids == reference_answer("scene-1", "Describe the driving scene.", params).token_ids
-    assert engine.entry("scene-1").account is not None
+    assert engine.entry("scene-1").maps.account is not None
 
 
 def test_a_question_on_a_new_scene_finds_its_head_maps_computed_by_the_prefill(make_engine, engine_scenes, monkeypatch):

@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from drivepi.service.engine.scene_cache import SceneCache, SceneEntry
+from drivepi.service.engine.scene_cache import SceneCache, SceneEntry, SceneMaps
 
 
 def test_scene_cache_is_an_lru_bounded_in_bytes():
@@ -24,7 +24,8 @@ def test_scene_cache_is_an_lru_bounded_in_bytes():
     assert cache.get("b") is None
     assert (cache.hits, cache.misses, cache.evictions) == (1, 1, 1)
     assert events == ["hit", "eviction", "miss"]
-    cache.get("a").occupancy = np.zeros(60, np.uint8)  # an entry grows: refresh() recounts and evicts
+    # An entry grows: refresh() recounts and evicts.
+    cache.get("a").maps = SceneMaps(np.zeros(60, np.uint8), np.zeros(0, np.float16), None, None, None)
     cache.refresh()
     assert cache.nbytes == 160 and len(cache) == 1
     cache.put("big", entry(1000))  # alone over the bound: kept, since its request needs it
