@@ -200,6 +200,12 @@ class DrivePIConfig(PreTrainedConfig):
                                  f"(one per class and score bin)")
 
     @property
+    def box_velocity_threshold(self) -> float | None:
+        """The weakest score of the object head's boxes that get a velocity: those that fill voxels or are named
+        (``DrivePI.agents``); None when neither does."""
+        return min((t for t in (self.agent_fill_threshold, self.object_threshold) if t is not None), default=None)
+
+    @property
     def num_vision_tokens(self) -> int:
         return (self.bev_size // self.patch_size) ** 2
 

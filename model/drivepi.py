@@ -517,8 +517,8 @@ class DrivePI(PreTrainedModel):
         if inputs.agents is None:
             head = self.heads["objects"]
             # Only the boxes that fill voxels or are named need a velocity: the weakest threshold that uses them.
-            used = [t for t in (self.config.agent_fill_threshold, self.config.object_threshold) if t is not None]
-            threshold = min(used, default=math.inf)
+            threshold = self.config.box_velocity_threshold
+            threshold = math.inf if threshold is None else threshold
             with torch.no_grad():
                 raw = head(inputs)
                 found = head.decode(raw, inputs)

@@ -109,9 +109,8 @@ def object_card(model: DrivePI) -> dict | None:
     config = model.config
     if "objects" not in model.heads:
         return None
-    used = [t for t in (config.agent_fill_threshold, config.object_threshold) if t is not None]
     return {"classes": list(MOVABLE_CLASSES), "named_from": config.object_threshold,
-            "velocity_from": min(used, default=None), "calibrated_counts": config.object_count_chances is not None}
+            "velocity_from": config.box_velocity_threshold, "calibrated_counts": config.object_count_chances is not None}
 
 
 @dataclass
